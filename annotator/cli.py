@@ -1,0 +1,160 @@
+"""The ``annotate`` command line: one thin function per verb over typed functions.
+
+Errors a user can cause (``AnnotatorError``) print one line and exit 2; anything else is a bug,
+printed with its traceback, exit 1. Heavy modules are imported inside the verbs that need them.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from annotator.errors import AnnotatorError
+
+app = typer.Typer(
+    name="annotate",
+    help="Turn bimanual teleoperation logs into GraphCoT-VLA training data.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+WorkOpt = Annotated[Path, typer.Option("--work", "-w", help="The work folder.")]
+PipelineOpt = Annotated[Path, typer.Option("--pipeline", "-p", help="The pipeline TOML (pipelines/*.toml).")]
+EpisodeOpt = Annotated[
+    list[str] | None, typer.Option("--episode", "-e", help="Only these episodes (default: all).")
+]
+
+
+def _episodes(work: Path, only: list[str] | None) -> tuple[object, object, list[str]]:
+    from annotator.errors import WorkdirError
+    from annotator.workdir import Workdir
+
+    wd = Workdir(work)
+    cfg = wd.load_pipeline()
+    eps = wd.episodes()
+    if only:
+        missing = sorted(set(only) - set(eps))
+        if missing:
+            raise WorkdirError(f"{work}: episode '{missing[0]}' is not ingested (known: {', '.join(eps) or 'none'})")
+        eps = [e for e in eps if e in only]
+    if not eps:
+        raise WorkdirError(f"{work}: no ingested episodes; run 'annotate ingest LOG --pipeline P.toml --work {work}'")
+    return wd, cfg, eps
+
+
+def _run_episode_stage(stage: str, work: Path, only: list[str] | None, force: bool) -> None:
+    from annotator.progress import progress
+    from annotator.stages.runner import run_stage
+
+    wd, cfg, eps = _episodes(work, only)
+    for ep in progress(eps, desc=stage, unit="episode"):
+        res = run_stage(stage, ep, cfg, wd, force=force)  # type: ignore[arg-type]
+        state = "current, skipped" if res.skipped else "done"
+        typer.echo(f"{stage} {ep}: {state} {_summary(res.stats)}")
+
+
+def _summary(stats: dict[str, object]) -> str:
+    keys = [k for k, v in stats.items() if isinstance(v, int | float | str)][:6]
+    return " ".join(f"{k}={stats[k]}" for k in keys)
+
+
+@app.command()
+def sim(
+    task: Annotated[str, typer.Option(help="food_preparation or outfit_selection")] = "food_preparation",
+    variant: Annotated[int, typer.Option(help="Object availability variant 1, 2 or 3 (the paper's table)")] = 1,
+    episodes: Annotated[int, typer.Option(help="Number of episodes (one log each)")] = 1,
+    seconds: Annotated[float, typer.Option(help="Episode length in simulated seconds")] = 8.0,
+    resolution: Annotated[str, typer.Option(help="Camera resolution WxH")] = "320x240",
+    format: Annotated[str, typer.Option("--format", help="mcap, rosbag2 or rosbag1")] = "mcap",
+    seed: Annotated[int, typer.Option(help="Seed of placements, clocks and drops")] = 0,
+    out: Annotated[Path, typer.Option(help="Output folder")] = Path("sim_logs"),
+) -> None:
+    """Simulate teleoperation episodes of the two-arm robot and write real logs."""
+    from annotator.sim.generate import SimOptions, simulate
+
+    opts = SimOptions.parse(
+        task=task, variant=variant, episodes=episodes, seconds=seconds, resolution=resolution,
+        fmt=format, seed=seed, out=out,
+    )
+    for path in simulate(opts):
+        typer.echo(str(path))
+
+
+@app.command()
+def ingest(
+    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags or ROS 2 bag folders")],
+    pipeline: PipelineOpt,
+    work: WorkOpt,
+) -> None:
+    """Read logs into per-stream Parquet tables, one episode per log."""
+    from annotator.config import load_pipeline
+    from annotator.stages.ingest import ingest_logs
+    from annotator.workdir import Workdir
+
+    cfg = load_pipeline(pipeline)
+    for ep, stats in ingest_logs(logs, cfg, Workdir(work)):
+        typer.echo(f"ingest {ep}: {_summary(stats)}")
+
+
+@app.command()
+def align(work: WorkOpt, episode: EpisodeOpt = None, force: bool = False) -> None:
+    """Align every stream to the reference camera's 30 Hz frames."""
+    _run_episode_stage("align", work, episode, force)
+
+
+@app.command()
+def graph(work: WorkOpt, episode: EpisodeOpt = None, force: bool = False) -> None:
+    """Build the per-frame Pose-Object Graph (detections, depth, forward kinematics)."""
+    _run_episode_stage("graph", work, episode, force)
+
+
+@app.command()
+def cot(work: WorkOpt, episode: EpisodeOpt = None, force: bool = False) -> None:
+    """Write the structured chain-of-thought of every frame."""
+    _run_episode_stage("cot", work, episode, force)
+
+
+@app.command()
+def shard(
+    work: WorkOpt,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The shard folder")],
+    episode: EpisodeOpt = None,
+) -> None:
+    """Join frames, graphs and CoT into Parquet shards with meta/ (info, episodes, stats, split)."""
+    from annotator.stages.shard import build_shards
+
+    wd, cfg, eps = _episodes(work, episode)
+    summary = build_shards(wd, cfg, eps, out)  # type: ignore[arg-type]
+    typer.echo(f"shard: {_summary(summary)}")
+
+
+def main() -> None:
+    """Console entry point: maps errors to one line and an exit code."""
+    try:
+        app(standalone_mode=False)
+    except AnnotatorError as err:
+        typer.echo(f"error: {err}", err=True)
+        sys.exit(err.exit_code)
+    except (typer.Exit, SystemExit) as ex:
+        code = getattr(ex, "exit_code", getattr(ex, "code", 0))
+        sys.exit(code if isinstance(code, int) else 1)
+    except (typer.Abort, KeyboardInterrupt):
+        typer.echo("aborted", err=True)
+        sys.exit(130)
+    except Exception as err:  # a bug: show everything
+        import click
+
+        if isinstance(err, click.ClickException):
+            err.show()
+            sys.exit(err.exit_code)
+        traceback.print_exc()
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,394 @@
+"""Pipeline configuration: one TOML file per robot-and-task setup, loaded into frozen dataclasses.
+
+Loading is strict: an unknown key, a wrong type or a missing required key is a ``ConfigError`` that
+names the file and the key (``pipelines/x.toml: [align] state: expected one of ...``). Defaults live
+here and nowhere else. Every key is documented in ``pipelines/README.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+from annotator.errors import ConfigError
+
+ClockName = Literal["header", "log"]
+StateMode = Literal["interpolate", "previous", "nearest"]
+DetectorName = Literal["sim", "yolo-world", "precomputed"]
+DepthMode = Literal["center", "median", "centroid"]
+GeneratorName = Literal["template", "openai"]
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    # URDF path; relative paths are resolved against the TOML file's folder.
+    urdf: Path
+    # The robot base frame (REP-103: x forward, z up); every 3D output is expressed in it.
+    base_frame: str
+    # URDF joint names in the order of the state/action vector.
+    joints: tuple[str, ...]
+    # End-effector link names (one per arm), nodes of the Pose-Object Graph.
+    end_effectors: tuple[str, ...]
+    # A display name; defaults to the URDF's robot name.
+    name: str = ""
+    # Joints whose chain origins become graph nodes; defaults to every arm joint in `joints`.
+    graph_joints: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    # Topic of the colour image (sensor_msgs/CompressedImage or sensor_msgs/Image).
+    rgb: str
+    # The camera's optical frame (z forward, x right, y down); resolved through /tf_static and FK.
+    frame: str
+    # Topic of the depth image (sensor_msgs/Image 16UC1/32FC1 or CompressedImage PNG); "" if none.
+    depth: str = ""
+    # Topic of sensor_msgs/CameraInfo; "" if the intrinsics are given below.
+    info: str = ""
+    # Metres per depth unit (0.001 for 16UC1 millimetres; 32FC1 depth is already metres).
+    depth_scale: float = 0.001
+    # Intrinsics [fx, fy, cx, cy] used when the log has no CameraInfo.
+    intrinsics: tuple[float, ...] = ()
+    # Simulator-only: instance segmentation topic (sensor_msgs/Image), "" for real robots.
+    segmentation: str = ""
+    # Simulator-only: topic with the true capture instant and joint vector of each render.
+    truth: str = ""
+
+
+@dataclass(frozen=True)
+class StreamsConfig:
+    # sensor_msgs/JointState of the measured joints (the observation.state source).
+    joint_state: str
+    # sensor_msgs/JointState of the commanded joint targets (the action source); "" if none.
+    joint_command: str = ""
+    # tf2_msgs/TFMessage (or legacy tf/tfMessage) with the fixed camera mounts.
+    tf_static: str = "/tf_static"
+    # Which timestamp is the truth: "header" (message header stamp) or "log" (recorder log time).
+    clock: ClockName = "header"
+    # std_msgs/String topic with the episode metadata as JSON (our simulator writes it); "" if none.
+    metadata: str = "/episode_metadata"
+    # Simulator-only: geometry_msgs/PoseArray with the true object poses at every head render.
+    truth_object_poses: str = ""
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    # The reference camera whose stamps define one output row per frame.
+    reference: str = "head"
+    # Max |Δt| for pairing another camera's frame; 0 means half the reference camera's period.
+    camera_tolerance_ms: float = 0.0
+    # How joint states are sampled at a frame stamp.
+    state: StateMode = "interpolate"
+    # The largest gap between the two bracketing joint samples that may be used.
+    state_max_gap_ms: float = 20.0
+
+
+@dataclass(frozen=True)
+class DetectorNoiseConfig:
+    # Gaussian jitter (pixels, std) added to each box edge by the `sim` detector.
+    box_jitter_px: float = 0.0
+    # Probability that the `sim` detector misses an object in a frame.
+    miss_rate: float = 0.0
+    # Expected number of false-positive boxes per frame.
+    false_positive_rate: float = 0.0
+    # Seed of the noise model (combined with the episode and frame for determinism).
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    # Detector back-end: "sim" (segmentation topic), "yolo-world" or "precomputed" (JSON Lines).
+    detector: DetectorName = "sim"
+    # Object classes to detect (YOLO-World prompts; labels kept by the other detectors).
+    classes: tuple[str, ...] = ()
+    # How a detection's depth becomes a 3D point: "center", "median" or "centroid".
+    depth: DepthMode = "centroid"
+    # Valid depth range in metres; depth outside it is invalid (the node is kept, flagged).
+    min_depth_m: float = 0.1
+    max_depth_m: float = 5.0
+    # The camera whose detections become object nodes.
+    camera: str = "head"
+    # Minimum detection score kept.
+    min_score: float = 0.0
+    # `precomputed`: the JSON Lines file (relative to the TOML file).
+    detections_file: str = ""
+    # `yolo-world`: the local weights file (nothing is downloaded).
+    weights: str = ""
+    # `sim`: the noise model.
+    noise: DetectorNoiseConfig = field(default_factory=DetectorNoiseConfig)
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    # Object label, as the detector reports it.
+    label: str
+    # Why it satisfies the instruction, e.g. ["river food"] or ["spicy"].
+    attributes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class OpenAIConfig:
+    # Base URL of an OpenAI-compatible server, e.g. http://127.0.0.1:8000/v1.
+    base_url: str = "http://127.0.0.1:8000/v1"
+    # Model name served there, e.g. Qwen/Qwen2.5-VL-7B-Instruct.
+    model: str = "Qwen/Qwen2.5-VL-7B-Instruct"
+    # Name of the environment variable that holds the API key ("" for none).
+    api_key_env: str = "OPENAI_API_KEY"
+    # Requests in flight at once.
+    concurrency: int = 4
+    # Attempts per request (with exponential backoff) before falling back to the template.
+    max_retries: int = 3
+    # Seconds per request.
+    timeout_s: float = 60.0
+    # Which frames get a VLM description: every `stride`-th frame (others reuse the latest).
+    stride: int = 30
+
+
+@dataclass(frozen=True)
+class CotConfig:
+    # The (ambiguous) instruction given to the robot.
+    instruction: str = ""
+    # Future-frame interval Δt in frames (t' = floor(t/Δt)·Δt + Δt, t'' = t + Δt).
+    delta_t: int = 30
+    # "template" (offline, deterministic) or "openai" (an OpenAI-compatible VLM server).
+    generator: GeneratorName = "template"
+    # The task knowledge: which objects satisfy the instruction, and why.
+    targets: tuple[TargetConfig, ...] = ()
+    # Seed for the choice of phrasings.
+    seed: int = 0
+    # Frames at the episode start over which feasibility is judged.
+    feasibility_frames: int = 10
+    # A short name of the goal place, used in the plan ("plate", "basket").
+    destination: str = "plate"
+    openai: OpenAIConfig = field(default_factory=OpenAIConfig)
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    # Action chunk length H; 0 means `[cot] delta_t`.
+    action_horizon: int = 0
+    # Target size of one Parquet shard file in megabytes.
+    target_shard_mb: int = 256
+    # Rows per Parquet row group (a streaming reader holds one at a time).
+    row_group_rows: int = 64
+    # Fraction of episodes held out for validation (chosen deterministically by episode).
+    val_fraction: float = 0.1
+    # zstd level of the Parquet files.
+    zstd_level: int = 3
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    robot: RobotConfig
+    cameras: dict[str, CameraConfig]
+    streams: StreamsConfig
+    align: AlignConfig = field(default_factory=AlignConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    cot: CotConfig = field(default_factory=CotConfig)
+    shard: ShardConfig = field(default_factory=ShardConfig)
+    # A free-form name of this setup.
+    name: str = ""
+    # Where the TOML was read from (not a key in the file).
+    source: Path = Path()
+
+    @property
+    def action_horizon(self) -> int:
+        return self.shard.action_horizon or self.cot.delta_t
+
+    @property
+    def base_dir(self) -> Path:
+        return self.source.parent
+
+    def resolve(self, relative: str | Path) -> Path:
+        """Resolve a path written in the TOML relative to the TOML's folder."""
+        p = Path(relative)
+        return p if p.is_absolute() else (self.base_dir / p).resolve()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The configuration as plain JSON-able data (paths as strings, the source left out)."""
+        d = _to_plain(self)
+        d.pop("source", None)
+        d["robot"]["urdf"] = str(self.robot.urdf)
+        return d
+
+    def hash(self) -> str:
+        """A stable hash of the configuration (and of the URDF's bytes)."""
+        payload = json.dumps(self.to_dict(), sort_keys=True).encode()
+        h = hashlib.sha256(payload)
+        if self.robot.urdf.is_file():
+            h.update(self.robot.urdf.read_bytes())
+        return h.hexdigest()[:16]
+
+    def section_hash(self, *sections: str) -> str:
+        """Hash of selected sections: a stage's completion marker depends only on what it reads."""
+        d = self.to_dict()
+        payload = json.dumps({s: d[s] for s in sections}, sort_keys=True).encode()
+        h = hashlib.sha256(payload)
+        if "robot" in sections and self.robot.urdf.is_file():
+            h.update(self.robot.urdf.read_bytes())
+        return h.hexdigest()[:16]
+
+
+def _to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, tuple | list):
+        return [_to_plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+# ---------------------------------------------------------------------------------------- loading
+
+
+def load_pipeline(path: str | Path) -> PipelineConfig:
+    """Read and check a pipeline TOML file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: pipeline file not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    return pipeline_from_dict(data, path)
+
+
+def pipeline_from_dict(data: dict[str, Any], source: Path) -> PipelineConfig:
+    """Build a ``PipelineConfig`` from parsed TOML, naming the file and key on any mistake."""
+    source = Path(source).resolve()
+    data = dict(data)
+    data.pop("source", None)
+    cfg = _build(PipelineConfig, data, source, [])
+    cfg = dataclasses.replace(cfg, source=source)
+    urdf = cfg.resolve(cfg.robot.urdf)
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, urdf=urdf))
+    _check(cfg, source)
+    return cfg
+
+
+def _where(path: list[str]) -> str:
+    if not path:
+        return "top level"
+    if len(path) == 1:
+        return f"[{path[0]}]"
+    return f"[{'.'.join(path[:-1])}] {path[-1]}"
+
+
+def _build(cls: type, data: Any, source: Path, path: list[str]) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {_where(path)}: expected a table, got {type(data).__name__}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = unknown[0]
+        import difflib
+
+        close = difflib.get_close_matches(key, list(fields), n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else f" (known keys: {', '.join(sorted(fields))})"
+        raise ConfigError(f"{source}: {_where([*path, key])}: unknown key{hint}")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{source}: {_where([*path, name])}: required key is missing")
+            continue
+        kwargs[name] = _convert(hints[name], data[name], source, [*path, name])
+    return cls(**kwargs)
+
+
+def _type_name(tp: Any) -> str:
+    if get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(tp: Any, value: Any, source: Path, path: list[str]) -> Any:
+    origin = get_origin(tp)
+    where = f"{source}: {_where(path)}"
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        return value
+    if origin in (Union, types.UnionType):
+        for arg in get_args(tp):
+            try:
+                return _convert(arg, value, source, path)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{where}: {value!r} has the wrong type")
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__}")
+        (item_tp, _ellipsis) = get_args(tp)
+        return tuple(_convert(item_tp, v, source, [*path[:-1], f"{path[-1]}[{i}]"]) for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        _key_tp, val_tp = get_args(tp)
+        return {k: _convert(val_tp, v, source, [*path, k]) for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        return _build(typing.cast(type, tp), value, source, path)
+    if tp is Path:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a path string, got {type(value).__name__}")
+        return Path(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported type {tp}")  # pragma: no cover - a bug in this module
+
+
+def _check(cfg: PipelineConfig, source: Path) -> None:
+    """Checks that span keys."""
+    if not cfg.cameras:
+        raise ConfigError(f"{source}: [cameras]: at least one camera is required")
+    if cfg.align.reference not in cfg.cameras:
+        raise ConfigError(
+            f"{source}: [align] reference: camera '{cfg.align.reference}' is not one of "
+            f"[cameras.*] ({', '.join(cfg.cameras)})"
+        )
+    if cfg.graph.camera not in cfg.cameras:
+        raise ConfigError(f"{source}: [graph] camera: '{cfg.graph.camera}' is not a configured camera")
+    if not cfg.robot.joints:
+        raise ConfigError(f"{source}: [robot] joints: the joint list is empty")
+    if len(set(cfg.robot.joints)) != len(cfg.robot.joints):
+        raise ConfigError(f"{source}: [robot] joints: a joint is listed twice")
+    if cfg.cot.delta_t < 1:
+        raise ConfigError(f"{source}: [cot] delta_t: must be at least 1, got {cfg.cot.delta_t}")
+    if cfg.shard.action_horizon < 0:
+        raise ConfigError(f"{source}: [shard] action_horizon: must be >= 0")
+    if not (0.0 < cfg.graph.min_depth_m < cfg.graph.max_depth_m):
+        raise ConfigError(f"{source}: [graph] min_depth_m/max_depth_m: need 0 < min < max")
+    for name, cam in cfg.cameras.items():
+        if cam.intrinsics and len(cam.intrinsics) != 4:
+            raise ConfigError(f"{source}: [cameras.{name}] intrinsics: expected [fx, fy, cx, cy]")
+        if cam.depth_scale <= 0:
+            raise ConfigError(f"{source}: [cameras.{name}] depth_scale: must be positive")
+    if cfg.graph.detector == "precomputed" and not cfg.graph.detections_file:
+        raise ConfigError(f"{source}: [graph] detections_file: required when detector = 'precomputed'")
+    if not cfg.robot.urdf.is_file():
+        raise ConfigError(f"{source}: [robot] urdf: file not found: {cfg.robot.urdf}")

@@ -1,0 +1,190 @@
+"""The work folder: layout, atomic writes and per-stage completion markers.
+
+```
+W/pipeline.toml                          the pipeline TOML the work folder was made with (verbatim)
+W/pipeline.json                          its source path, hash and resolved configuration
+W/episodes/<episode>/<stage>/...         a stage's outputs for one episode
+W/episodes/<episode>/<stage>/DONE.json   config hash, input hash, stats: written last
+W/status/<episode>.<stage>.failed.json   the one-line reason of the latest failure
+W/logs/<episode>.<stage>.log             what the stage printed for that episode
+```
+A stage writes its whole output folder under a temporary name and renames it into place, so a
+crash leaves either the previous complete output or nothing; the marker is written after the rename.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from annotator.config import PipelineConfig, pipeline_from_dict
+from annotator.errors import WorkdirError
+
+STAGES = ("ingest", "align", "graph", "cot")
+DONE = "DONE.json"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def dumps_json(obj: Any) -> bytes:
+    """The one JSON encoding used for every file we write (sorted keys: byte-identical reruns)."""
+    return (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, dumps_json(obj))
+
+
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        raise WorkdirError(f"{path}: missing") from err
+    except json.JSONDecodeError as err:
+        raise WorkdirError(f"{path}: not valid JSON ({err}); delete it and rerun the stage") from err
+
+
+def file_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Workdir:
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    # ----------------------------------------------------------------------------- layout
+    @property
+    def pipeline_toml(self) -> Path:
+        return self.root / "pipeline.toml"
+
+    @property
+    def episodes_dir(self) -> Path:
+        return self.root / "episodes"
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def status_dir(self) -> Path:
+        return self.root / "status"
+
+    def episode_dir(self, episode: str) -> Path:
+        return self.episodes_dir / episode
+
+    def stage_dir(self, episode: str, stage: str) -> Path:
+        return self.episodes_dir / episode / stage
+
+    def episodes(self) -> list[str]:
+        """Episodes with a complete ingest, sorted."""
+        if not self.episodes_dir.is_dir():
+            return []
+        return sorted(p.name for p in self.episodes_dir.iterdir() if (p / "ingest" / DONE).is_file())
+
+    # ----------------------------------------------------------------------------- pipeline
+    def save_pipeline(self, cfg: PipelineConfig) -> None:
+        """Record the pipeline this work folder is made with; refuse a different one."""
+        text = cfg.source.read_text(encoding="utf-8")
+        if self.pipeline_toml.is_file():
+            old = read_json(self.root / "pipeline.json")
+            if old.get("hash") == cfg.hash():
+                return
+        self.root.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(self.pipeline_toml, text.encode())
+        atomic_write_json(
+            self.root / "pipeline.json",
+            {"source": str(cfg.source), "hash": cfg.hash(), "config": cfg.to_dict()},
+        )
+
+    def load_pipeline(self) -> PipelineConfig:
+        """The pipeline recorded in the work folder (paths resolved against the original TOML)."""
+        if not self.pipeline_toml.is_file():
+            raise WorkdirError(
+                f"{self.root}: not a work folder (no pipeline.toml); run 'annotate ingest LOG --pipeline P.toml "
+                f"--work {self.root}' first"
+            )
+        meta = read_json(self.root / "pipeline.json")
+        data = tomllib.loads(self.pipeline_toml.read_text(encoding="utf-8"))
+        return pipeline_from_dict(data, Path(meta["source"]))
+
+    # ----------------------------------------------------------------------------- stages
+    @contextlib.contextmanager
+    def stage_output(self, episode: str, stage: str) -> Iterator[Path]:
+        """Yield a temporary folder; on success it replaces the stage's folder atomically."""
+        final = self.stage_dir(episode, stage)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.with_name(f".{stage}.tmp-{os.getpid()}")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        try:
+            yield tmp
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        old = final.with_name(f".{stage}.old-{os.getpid()}")
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def mark_done(self, episode: str, stage: str, config_hash: str, input_hash: str, stats: dict[str, Any]) -> None:
+        atomic_write_json(
+            self.stage_dir(episode, stage) / DONE,
+            {"stage": stage, "episode": episode, "config_hash": config_hash, "input_hash": input_hash, "stats": stats},
+        )
+        failed = self.status_dir / f"{episode}.{stage}.failed.json"
+        failed.unlink(missing_ok=True)
+
+    def mark_failed(self, episode: str, stage: str, reason: str) -> None:
+        atomic_write_json(self.status_dir / f"{episode}.{stage}.failed.json", {"reason": reason})
+
+    def done_record(self, episode: str, stage: str) -> dict[str, Any] | None:
+        path = self.stage_dir(episode, stage) / DONE
+        if not path.is_file():
+            return None
+        rec = read_json(path)
+        return rec if isinstance(rec, dict) else None
+
+    def is_current(self, episode: str, stage: str, config_hash: str, input_hash: str) -> bool:
+        rec = self.done_record(episode, stage)
+        return bool(rec) and rec["config_hash"] == config_hash and rec["input_hash"] == input_hash  # type: ignore[index]
+
+    def marker_hash(self, episode: str, stage: str) -> str:
+        """The hash a downstream stage records as its input: the upstream marker's bytes."""
+        path = self.require(episode, stage) / DONE
+        return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+    def require(self, episode: str, stage: str) -> Path:
+        """The folder of a completed stage, or an error that names the command to run."""
+        d = self.stage_dir(episode, stage)
+        if not (d / DONE).is_file():
+            raise WorkdirError(
+                f"{self.root}: episode '{episode}' has no complete '{stage}' output; run "
+                f"'annotate {stage} --work {self.root}' first"
+            )
+        return d
