@@ -133,6 +133,92 @@ def shard(
     typer.echo(f"shard: {_summary(summary)}")
 
 
+@app.command()
+def calibrate(work: WorkOpt, episode: EpisodeOpt = None) -> None:
+    """Calibration self-check: project each end effector into the head image, report pixel error."""
+    from annotator.perception.calibration import calibration_report
+
+    wd, cfg, eps = _episodes(work, episode)
+    for ep in eps:
+        typer.echo(calibration_report(wd, cfg, ep).render())  # type: ignore[arg-type]
+
+
+@app.command()
+def validate(shards: Annotated[Path, typer.Argument(help="A shard folder (the --out of shard/run)")]) -> None:
+    """Check a shard folder the way a trainer relies on it; exit non-zero on any problem."""
+    from annotator.validate import validate_shards
+
+    report = validate_shards(shards)
+    typer.echo(report.render())
+    if not report.ok:
+        raise typer.Exit(2)
+
+
+@app.command()
+def view(
+    work: Annotated[Path | None, typer.Option("--work", "-w", help="A work folder")] = None,
+    shards: Annotated[Path | None, typer.Option("--shards", help="A shard folder")] = None,
+    episode: Annotated[str | None, typer.Option("--episode", "-e", help="Episode id (work) or index (shards)")] = None,
+    save: Annotated[Path | None, typer.Option("--save", help="Write an .rrd file instead of opening a viewer")] = None,
+    connect: Annotated[str | None, typer.Option("--connect", help="gRPC URL of a running viewer")] = None,
+    memory_limit: Annotated[str, typer.Option(help="Memory limit of a spawned viewer")] = "2GB",
+) -> None:
+    """Inspect an episode in Rerun: cameras, depth, the 3D graph, the CoT and the alignment."""
+    from annotator.view import ViewOptions, view_episode
+
+    view_episode(ViewOptions(work=work, shards=shards, episode=episode, save=save, connect=connect,
+                             memory_limit=memory_limit))
+
+
+@app.command()
+def train(
+    shards: Annotated[Path, typer.Option("--shards", help="A shard folder")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Checkpoint and log folder")],
+    steps: Annotated[int, typer.Option(help="Optimisation steps")] = 300,
+    batch_size: Annotated[int, typer.Option(help="Samples per step")] = 16,
+    cot_dropout: Annotated[float, typer.Option(help="CoT supervision dropout probability p")] = 0.5,
+    workers: Annotated[int, typer.Option(help="DataLoader workers")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed")] = 0,
+) -> None:
+    """Train the small GraphCoT-style model on shards (CPU, minutes)."""
+    from annotator.train.loop import TrainOptions, train_model
+
+    result = train_model(TrainOptions(shards=shards, out=out, steps=steps, batch_size=batch_size,
+                                      cot_dropout=cot_dropout, workers=workers, seed=seed))
+    typer.echo(result.render())
+
+
+@app.command()
+def run(
+    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags or ROS 2 bag folders")],
+    pipeline: PipelineOpt,
+    work: WorkOpt,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The shard folder")],
+    executor: Annotated[str, typer.Option(help="local (process pool) or ray")] = "local",
+    workers: Annotated[int, typer.Option(help="Parallel episodes")] = 2,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (default: start a local one)")] = None,
+    include_failed: Annotated[bool, typer.Option(help="Shard even when some episodes failed")] = False,
+) -> None:
+    """The whole pipeline over many episodes: ingest, align, graph, cot per episode, then shard."""
+    from annotator.config import load_pipeline
+    from annotator.executors import RunOptions, run_pipeline
+
+    cfg = load_pipeline(pipeline)
+    result = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=executor, workers=workers,
+                                     address=address, include_failed=include_failed), cfg)
+    typer.echo(result.render())
+    if not result.ok:
+        raise typer.Exit(2)
+
+
+@app.command()
+def status(work: WorkOpt) -> None:
+    """What is done, pending and failed in a work folder, with each failure's reason and log."""
+    from annotator.executors import status_report
+
+    typer.echo(status_report(work).render())
+
+
 def main() -> None:
     """Console entry point: maps errors to one line and an exit code."""
     try:
