@@ -197,7 +197,7 @@ def run(
     executor: Annotated[str, typer.Option(help="local (process pool) or ray")] = "local",
     workers: Annotated[int, typer.Option(help="Parallel episodes")] = 2,
     address: Annotated[str | None, typer.Option(help="Ray cluster address (default: start a local one)")] = None,
-    include_failed: Annotated[bool, typer.Option(help="Shard even when some episodes failed")] = False,
+    strict: Annotated[bool, typer.Option(help="Build no shards when any episode failed")] = False,
 ) -> None:
     """The whole pipeline over many episodes: ingest, align, graph, cot per episode, then shard."""
     from annotator.config import load_pipeline
@@ -205,7 +205,7 @@ def run(
 
     cfg = load_pipeline(pipeline)
     result = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=executor, workers=workers,
-                                     address=address, include_failed=include_failed), cfg)
+                                     address=address, include_failed=not strict), cfg)
     typer.echo(result.render())
     if not result.ok:
         raise typer.Exit(2)
