@@ -100,6 +100,8 @@ class DetectorNoiseConfig:
     false_positive_rate: float = 0.0
     # Seed of the noise model (combined with the episode and frame for determinism).
     seed: int = 0
+    # Whether the `sim` detector passes instance masks on (false: boxes only, like YOLO-World).
+    masks: bool = True
 
 
 @dataclass(frozen=True)
@@ -123,6 +125,9 @@ class GraphConfig:
     weights: str = ""
     # `sim`: the noise model.
     noise: DetectorNoiseConfig = field(default_factory=DetectorNoiseConfig)
+    # `centroid` mode: an object between the fingers of a closing gripper whose visible points come
+    # within this distance (m) of its end effector is held: its node goes to the end effector. 0: off.
+    grasp_radius_m: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -143,12 +148,28 @@ class OpenAIConfig:
     api_key_env: str = "OPENAI_API_KEY"
     # Requests in flight at once.
     concurrency: int = 4
-    # Attempts per request (with exponential backoff) before falling back to the template.
+    # Attempts per request (with exponential backoff); a server still unreachable (or answering
+    # HTTP errors) after them stops the stage with a GeneratorError. A malformed answer falls back
+    # to the template for that frame instead.
     max_retries: int = 3
     # Seconds per request.
     timeout_s: float = 60.0
     # Which frames get a VLM description: every `stride`-th frame (others reuse the latest).
     stride: int = 30
+    # First backoff in seconds between attempts (doubled after each failed attempt).
+    backoff_s: float = 1.0
+    # Most tokens per answer.
+    max_tokens: int = 256
+    # The scene prompt (the paper's first prompt); {destination} and {instruction} are filled in.
+    scene_prompt: str = (
+        "The desk contains the necessary items and a {destination}. Please observe the image and "
+        "describe the items on the desk with very simple sentences."
+    )
+    # The feedback prompt (the paper's second), sent only when a target is missing.
+    feedback_prompt: str = (
+        "{instruction} Please recommend the items that are still missing from the table and needed "
+        "with very simple sentences."
+    )
 
 
 @dataclass(frozen=True)
@@ -167,6 +188,19 @@ class CotConfig:
     feasibility_frames: int = 10
     # A short name of the goal place, used in the plan ("plate", "basket").
     destination: str = "plate"
+    # Arm names, one per [robot] end_effectors entry; default: each end effector's name up to its
+    # first "_" ("left_tcp" -> "left").
+    arms: tuple[str, ...] = ()
+    # Gripper joints in [robot] joints, one per end effector; default: the joint that starts with
+    # the arm's name and contains "finger" or "gripper".
+    gripper_joints: tuple[str, ...] = ()
+    # A gripper counts as closed once its joint drops below this (metres; the Panda finger is 0.04
+    # open and stops at half the object's width, 0.033 on the simulator's shorts) ...
+    gripper_closed_below_m: float = 0.036
+    # ... and as open again once it rises above this (hysteresis; must be >= the closed level).
+    gripper_open_above_m: float = 0.038
+    # A closing gripper grasps the nearest object within this distance of its end effector.
+    grasp_max_distance_m: float = 0.15
     openai: OpenAIConfig = field(default_factory=OpenAIConfig)
 
 
@@ -379,6 +413,14 @@ def _check(cfg: PipelineConfig, source: Path) -> None:
         raise ConfigError(f"{source}: [robot] joints: a joint is listed twice")
     if cfg.cot.delta_t < 1:
         raise ConfigError(f"{source}: [cot] delta_t: must be at least 1, got {cfg.cot.delta_t}")
+    if cfg.cot.feasibility_frames < 1:
+        raise ConfigError(f"{source}: [cot] feasibility_frames: must be at least 1")
+    if not (0.0 < cfg.cot.gripper_closed_below_m <= cfg.cot.gripper_open_above_m):
+        raise ConfigError(
+            f"{source}: [cot] gripper_closed_below_m/gripper_open_above_m: need 0 < closed <= open"
+        )
+    if cfg.cot.openai.stride < 1 or cfg.cot.openai.concurrency < 1 or cfg.cot.openai.max_retries < 1:
+        raise ConfigError(f"{source}: [cot.openai] stride, concurrency and max_retries: must be at least 1")
     if cfg.shard.action_horizon < 0:
         raise ConfigError(f"{source}: [shard] action_horizon: must be >= 0")
     if not (0.0 < cfg.graph.min_depth_m < cfg.graph.max_depth_m):

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -97,7 +97,9 @@ def header(stamp_ns: int, frame_id: str) -> Any:
 def compressed_image(stamp_ns: int, frame_id: str, fmt: str, data: bytes | NDArray[np.uint8]) -> Any:
     """sensor_msgs/msg/CompressedImage; ``fmt`` e.g. ``"jpeg"`` or ``"png"``."""
     buf = np.frombuffer(bytes(data), dtype=np.uint8) if not isinstance(data, np.ndarray) else data
-    return CompressedImage(header=header(stamp_ns, frame_id), format=fmt, data=buf.astype(np.uint8, copy=False))
+    return CompressedImage(
+        header=header(stamp_ns, frame_id), format=fmt, data=buf.astype(np.uint8, copy=False)
+    )
 
 
 _ENCODING_DTYPE = {
@@ -190,7 +192,9 @@ def joint_state(
     for what, arr in (("velocities", vel), ("efforts", eff)):
         if len(arr) not in (0, len(names)):
             raise ValueError(f"{len(names)} joint names but {len(arr)} {what}")
-    return JointState(header=header(stamp_ns, frame_id), name=list(names), position=pos, velocity=vel, effort=eff)
+    return JointState(
+        header=header(stamp_ns, frame_id), name=list(names), position=pos, velocity=vel, effort=eff
+    )
 
 
 def quat_xyzw_from_matrix(R: ArrayLike) -> NDArray[np.float64]:
@@ -272,7 +276,7 @@ def to_ros1(msg: Any, msgtype: str | None = None) -> Any:
     except KeyError as err:
         raise ValueError(f"message type {name} has no ROS 1 definition") from err
     kwargs: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
+    for f in dataclasses.fields(cast(Any, cls)):
         if f.name == "seq" and name == "std_msgs/msg/Header":
             kwargs["seq"] = 0
             continue

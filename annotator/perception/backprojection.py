@@ -1,0 +1,264 @@
+"""Depth back-projection: ``P_cam = D · K⁻¹ (u, v, 1)ᵀ``, and the three depth modes.
+
+Pixel conventions. ``K`` follows ROS/OpenCV: integer (u, v) are pixel *centres*, so pixel (i, j)
+sits at u = i, v = j. Boxes are ``[x1, y1, x2, y2]`` in pixel-*edge* coordinates, as detectors report
+them (the image spans [0, W] x [0, H]); a box's centre in K's coordinates is ((x1+x2)/2 − ½, (y1+y2)/2 − ½).
+Depth is float32 metres along the optical axis (z), 0/NaN where the sensor saw nothing.
+
+Depth modes (``[graph] depth``):
+- ``center``: the paper's F_center: the depth of the pixel under the box centre, back-projected through
+  the box centre. It sees the object's near surface, so the point lies ~ half an object in front of
+  the centre.
+- ``median``: the median of the valid depth over the mask (or, without a mask, the central half of
+  the box), back-projected through the box centre.
+- ``centroid`` (default): the mean of the back-projected mask points after outlier rejection, then
+  corrected for the visible-surface bias: the mean of the visible surface of a convex, roughly
+  ellipsoidal object lies on the ray through its centre, at 2/3 of the way from the centre to the
+  near surface on that ray (exact for any ellipsoid under orthographic viewing, with pixels sampling
+  the projected area uniformly). With ``z_c`` the mean's depth and ``z_s`` the surface depth under the
+  mean's pixel, the centre is at depth ``z_s + 3 (z_c − z_s)`` on that ray. The correction needs no
+  object model or size (a flat plate gets ~0, a ball 2/3 of its radius) and is capped by the points'
+  lateral extent. Without a mask, the mask is the depth foreground inside the box.
+
+Invalid depth (zero, NaN, out of [min, max]) never yields a point at the origin: the estimate is
+returned with ``valid=False``, NaN coordinates and a reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from annotator.errors import GeometryError
+
+DEPTH_MODES = ("center", "median", "centroid")
+# Outlier rejection of the centroid mode: keep |z − median| <= max(K_MAD · 1.4826 · MAD, MIN_BAND_M).
+K_MAD = 3.0
+MIN_BAND_M = 0.01
+
+
+def intrinsics_matrix(info: dict[str, Any], where: str = "camera_info") -> np.ndarray:
+    """K (3x3 float64) from an ingest/camera_info.json entry (``K`` row-major 9 values)."""
+    k = info.get("K") or info.get("k")
+    if k is None or len(k) != 9:
+        raise GeometryError(f"{where}: no 3x3 K; the camera needs a CameraInfo topic or [cameras.*] intrinsics")
+    K = np.asarray(k, dtype=np.float64).reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.isfinite(K).all()):
+        raise GeometryError(f"{where}: K = {list(k)} has no positive focal length; check the CameraInfo topic")
+    return K
+
+
+def backproject(u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Points (N, 3) in the camera frame: ``D · K⁻¹ (u, v, 1)ᵀ`` for pixel coordinates in K's convention."""
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    d = np.asarray(depth, dtype=np.float64)
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = (v - cy) / fy
+    x = (u - cx - s * y) / fx
+    return np.stack([x * d, y * d, d], axis=-1)
+
+
+def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N, 2) in K's convention of camera-frame points (N, 3) (z > 0 expected)."""
+    p = np.asarray(points, dtype=np.float64)
+    uvw = p @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return uvw[..., :2] / uvw[..., 2:3]
+
+
+def valid_depth(d: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d) & (d >= min_depth) & (d <= max_depth)
+
+
+@dataclass(frozen=True)
+class DepthEstimate:
+    """A detection's 3D point in the camera frame and how it was obtained."""
+
+    point_cam: tuple[float, float, float]
+    depth_m: float  # the depth (z) the point was placed at; NaN if none
+    valid: bool
+    reason: str  # "" when valid
+    n_points: int  # depth pixels used
+    # ``centroid`` mode: the visible object points kept (camera frame, (N, 3)), for grasp reasoning.
+    points: np.ndarray | None = field(default=None, compare=False, repr=False)
+    # ``centroid`` mode: fraction of the mask's outline where something nearer hides the object.
+    occluded: float = 0.0
+
+
+def _invalid(reason: str, n: int = 0) -> DepthEstimate:
+    nan = float("nan")
+    return DepthEstimate((nan, nan, nan), nan, False, reason, n)
+
+
+def _box_pixels(bbox: Sequence[float], width: int, height: int, shrink: float = 1.0) -> tuple[int, int, int, int]:
+    """Integer pixel ranges [c0, c1) x [r0, r1) whose centres lie in the (shrunken) box, clipped."""
+    x1, y1, x2, y2 = (float(b) for b in bbox)
+    cxe, cye = (x1 + x2) / 2, (y1 + y2) / 2
+    hw, hh = (x2 - x1) / 2 * shrink, (y2 - y1) / 2 * shrink
+    c0 = max(0, math.ceil(cxe - hw - 0.5))
+    c1 = min(width, math.floor(cxe + hw - 0.5) + 1)
+    r0 = max(0, math.ceil(cye - hh - 0.5))
+    r1 = min(height, math.floor(cye + hh - 0.5) + 1)
+    if c1 <= c0 or r1 <= r0:  # a box smaller than a pixel: its centre pixel
+        c0, r0 = min(max(int(math.floor(cxe)), 0), width - 1), min(max(int(math.floor(cye)), 0), height - 1)
+        c1, r1 = c0 + 1, r0 + 1
+    return c0, c1, r0, r1
+
+
+def box_center(bbox: Sequence[float]) -> tuple[float, float]:
+    """The box centre in K's coordinates (pixel centres at integers)."""
+    x1, y1, x2, y2 = (float(b) for b in bbox)
+    return (x1 + x2) / 2 - 0.5, (y1 + y2) / 2 - 0.5
+
+
+def _reason_for(d: np.ndarray, min_depth: float, max_depth: float, what: str) -> str:
+    finite = d[np.isfinite(d) & (d > 0)]
+    if finite.size == 0:
+        return f"no depth {what} (zero or NaN)"
+    return f"depth {what} out of range [{min_depth:g}, {max_depth:g}] m (median {float(np.median(finite)):.3f} m)"
+
+
+def foreground_mask(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], min_depth: float,
+                    max_depth: float) -> np.ndarray:
+    """Without a detector mask: the box pixels at the depth of the box's central half (the object)."""
+    h, w = depth.shape
+    mask = np.zeros((h, w), dtype=bool)
+    c0, c1, r0, r1 = _box_pixels(bbox, w, h, 0.5)
+    core = depth[r0:r1, c0:c1]
+    ok = valid_depth(core, min_depth, max_depth)
+    if not ok.any():
+        return mask
+    z_ref = float(np.median(core[ok]))
+    x1, y1, x2, y2 = (float(b) for b in bbox)
+    size_m = max(x2 - x1, y2 - y1) * z_ref / K[0, 0]
+    c0, c1, r0, r1 = _box_pixels(bbox, w, h)
+    box = depth[r0:r1, c0:c1]
+    with np.errstate(invalid="ignore"):
+        keep = valid_depth(box, min_depth, max_depth) & (np.abs(box - z_ref) <= max(0.5 * size_m, MIN_BAND_M))
+    mask[r0:r1, c0:c1] = keep
+    return mask
+
+
+def estimate_point(
+    depth: np.ndarray | None,
+    K: np.ndarray,
+    bbox: Sequence[float],
+    mask: np.ndarray | None,
+    mode: str,
+    min_depth: float,
+    max_depth: float,
+) -> DepthEstimate:
+    """One detection's 3D point (camera frame) by ``mode``; never a point at the origin."""
+    if depth is None:
+        return _invalid("no depth image at this frame")
+    h, w = depth.shape
+    uc, vc = box_center(bbox)
+    if mode == "center":
+        i = min(max(int(math.floor(uc + 0.5)), 0), w - 1)
+        j = min(max(int(math.floor(vc + 0.5)), 0), h - 1)
+        d = float(depth[j, i])
+        if not valid_depth(np.array([d]), min_depth, max_depth)[0]:
+            return _invalid(_reason_for(np.array([d]), min_depth, max_depth, "at the box centre"), 0)
+        p = backproject(np.array([uc]), np.array([vc]), np.array([d]), K)[0]
+        return DepthEstimate((float(p[0]), float(p[1]), float(p[2])), float(d), True, "", 1)
+    if mode == "median":
+        if mask is not None:
+            vals = depth[mask]
+            what = "in the mask"
+        else:
+            c0, c1, r0, r1 = _box_pixels(bbox, w, h, 0.5)
+            vals = depth[r0:r1, c0:c1].ravel()
+            what = "in the box's central half"
+        ok = valid_depth(vals, min_depth, max_depth)
+        if not ok.any():
+            return _invalid(_reason_for(vals, min_depth, max_depth, what), 0)
+        d = float(np.median(vals[ok]))
+        p = backproject(np.array([uc]), np.array([vc]), np.array([d]), K)[0]
+        return DepthEstimate((float(p[0]), float(p[1]), float(p[2])), d, True, "", int(ok.sum()))
+    if mode == "centroid":
+        return _centroid(depth, K, bbox, mask, min_depth, max_depth)
+    raise GeometryError(f"[graph] depth: unknown mode '{mode}'; use one of {', '.join(DEPTH_MODES)}")
+
+
+def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.ndarray | None,
+              min_depth: float, max_depth: float) -> DepthEstimate:
+    h, w = depth.shape
+    if mask is None:
+        mask = foreground_mask(depth, K, bbox, min_depth, max_depth)
+        what = "in the box"
+    else:
+        what = "in the mask"
+    rows, cols = np.nonzero(mask)
+    d = depth[rows, cols].astype(np.float64)
+    ok = valid_depth(d, min_depth, max_depth)
+    if not ok.any():
+        return _invalid(_reason_for(d, min_depth, max_depth, what) if d.size else f"empty mask {what}", 0)
+    rows, cols, d = rows[ok], cols[ok], d[ok]
+    med = float(np.median(d))
+    mad = float(np.median(np.abs(d - med)))
+    keep = np.abs(d - med) <= max(K_MAD * 1.4826 * mad, MIN_BAND_M)
+    rows, cols, d = rows[keep], cols[keep], d[keep]
+    pts = backproject(cols.astype(np.float64), rows.astype(np.float64), d, K)
+    # A pixel sees an area ∝ z² across its ray: weighting by z² makes the mean an area mean (what the
+    # ellipsoid argument assumes) instead of favouring the near side of large, tilted surfaces.
+    weights = d * d
+    c_vis = (pts * weights[:, None]).sum(axis=0) / weights.sum()
+    u, v = project(c_vis[None], K)[0]
+    z_s = _surface_depth(depth, mask, u, v, min_depth, max_depth, rows, cols, d)
+    z_c = float(c_vis[2])
+    correction = max(0.0, 3.0 * (z_c - z_s))  # from the mean's depth to the centre: 2 (z_c − z_s)
+    ray = c_vis / z_c
+    # A guard against depth noise: the object cannot be deeper than it is wide.
+    lateral = pts - np.outer(pts @ ray / (ray @ ray), ray)
+    half_extent = float(np.max(np.linalg.norm(lateral - lateral.mean(axis=0), axis=1))) if len(pts) > 1 else 0.0
+    correction = min(correction, 3.0 * half_extent) if len(pts) > 1 else 0.0
+    z = z_s + correction if correction > 0.0 else z_c
+    p = ray * z
+    occ = occluded_fraction(depth, mask, min_depth, max_depth)
+    return DepthEstimate((float(p[0]), float(p[1]), float(p[2])), float(z), True, "", int(len(d)), pts, occ)
+
+
+# Something at least this much nearer than the object's edge pixel hides the object there.
+OCCLUSION_STEP_M = 0.01
+
+
+def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float) -> float:
+    """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
+    ``OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there."""
+    h, w = mask.shape
+    pad_m = np.pad(mask, 1, constant_values=False)
+    pad_d = np.pad(depth.astype(np.float64), 1, constant_values=np.nan)
+    edge = np.zeros_like(mask)
+    occ = np.zeros_like(mask)
+    with np.errstate(invalid="ignore"):
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            nm = pad_m[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w]
+            nd = pad_d[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w]
+            out = mask & ~nm
+            edge |= out
+            nearer = nd < depth - OCCLUSION_STEP_M
+            occ |= out & nearer & valid_depth(nd, min_depth, max_depth)
+    n = int(edge.sum())
+    return float(occ.sum()) / n if n else 0.0
+
+
+def _surface_depth(depth: np.ndarray, mask: np.ndarray, u: float, v: float, min_depth: float,
+                   max_depth: float, rows: np.ndarray, cols: np.ndarray, d: np.ndarray) -> float:
+    """Depth of the object's surface at (u, v): bilinear over the 4 neighbours when all are on the
+    object, else the nearest kept pixel."""
+    h, w = depth.shape
+    i0, j0 = int(math.floor(u)), int(math.floor(v))
+    if 0 <= i0 < w - 1 and 0 <= j0 < h - 1:
+        quad = depth[j0:j0 + 2, i0:i0 + 2].astype(np.float64)
+        mq = mask[j0:j0 + 2, i0:i0 + 2]
+        if mq.all() and valid_depth(quad, min_depth, max_depth).all():
+            a, b = u - i0, v - j0
+            return float((1 - b) * ((1 - a) * quad[0, 0] + a * quad[0, 1]) + b * ((1 - a) * quad[1, 0] + a * quad[1, 1]))
+    k = int(np.argmin((cols - u) ** 2 + (rows - v) ** 2))
+    return float(d[k])

@@ -1,0 +1,87 @@
+"""Decoding of the ingest stage's encoded images (rows of ``ingest_image`` tables).
+
+Depth becomes float32 metres (``16UC1``/``mono16`` times the camera's ``depth_scale``; ``32FC1`` is
+metres already; PNG payloads are 16-bit). Segmentation (``mono16``/``16UC1``/PNG) becomes integer ids.
+Colour (JPEG/PNG, ``rgb8``/``bgr8``/``mono8``) becomes an (H, W, 3) uint8 RGB array.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from annotator.errors import GeometryError
+
+
+def _raw(data: bytes, width: int, height: int, step: int, dtype: str, channels: int, where: str) -> np.ndarray:
+    item = np.dtype(dtype).itemsize * channels
+    step = step or width * item
+    if len(data) < step * height or step < width * item:
+        raise GeometryError(f"{where}: image payload of {len(data)} bytes is too short for {width}x{height} "
+                            f"(step {step}); re-ingest the log")
+    rows = np.frombuffer(data, dtype=np.uint8, count=step * height).reshape(height, step)
+    arr = rows[:, : width * item].copy().view(dtype)
+    return arr.reshape(height, width, channels) if channels > 1 else arr.reshape(height, width)
+
+
+def _imdecode(data: bytes, flags: int, where: str) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    if img is None:
+        raise GeometryError(f"{where}: the compressed image cannot be decoded; check the topic's format")
+    return img
+
+
+def decode_depth(row: dict[str, Any], depth_scale: float, where: str = "depth") -> np.ndarray:
+    """A depth image row -> (H, W) float32 metres (0 or NaN where the sensor saw nothing)."""
+    import cv2
+
+    enc = str(row["encoding"]).lower()
+    data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
+    if enc in ("16uc1", "mono16"):
+        return _raw(data, w, h, step, "<u2", 1, where).astype(np.float32) * np.float32(depth_scale)
+    if enc == "32fc1":
+        return _raw(data, w, h, step, "<f4", 1, where).astype(np.float32)
+    if enc in ("png", "16uc1; png compressed", "compresseddepth") or data[:8] == b"\x89PNG\r\n\x1a\n":
+        img = _imdecode(data, cv2.IMREAD_UNCHANGED, where)
+        if img.dtype != np.uint16:
+            raise GeometryError(f"{where}: depth PNG is {img.dtype}, expected 16-bit; never store depth in 8 bits")
+        return img.astype(np.float32) * np.float32(depth_scale)
+    raise GeometryError(f"{where}: depth encoding '{row['encoding']}' is not supported (16UC1, 32FC1, PNG)")
+
+
+def decode_ids(row: dict[str, Any], where: str = "segmentation") -> np.ndarray:
+    """An instance-segmentation row -> (H, W) int32 ids (0 = background)."""
+    import cv2
+
+    enc = str(row["encoding"]).lower()
+    data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
+    if enc in ("16uc1", "mono16"):
+        return _raw(data, w, h, step, "<u2", 1, where).astype(np.int32)
+    if enc in ("32sc1",):
+        return _raw(data, w, h, step, "<i4", 1, where).astype(np.int32)
+    if enc == "mono8" or enc == "8uc1":
+        return _raw(data, w, h, step, "u1", 1, where).astype(np.int32)
+    if enc == "png":
+        return _imdecode(data, cv2.IMREAD_UNCHANGED, where).astype(np.int32)
+    raise GeometryError(f"{where}: segmentation encoding '{row['encoding']}' is not supported (mono16, PNG)")
+
+
+def decode_rgb(row: dict[str, Any], where: str = "rgb") -> np.ndarray:
+    """A colour image row -> (H, W, 3) uint8 RGB."""
+    import cv2
+
+    enc = str(row["encoding"]).lower()
+    data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
+    if enc == "rgb8":
+        return _raw(data, w, h, step, "u1", 3, where)
+    if enc == "bgr8":
+        return _raw(data, w, h, step, "u1", 3, where)[..., ::-1].copy()
+    if enc == "mono8":
+        g = _raw(data, w, h, step, "u1", 1, where)
+        return np.repeat(g[..., None], 3, axis=2)
+    if enc in ("jpeg", "jpg", "png"):
+        return _imdecode(data, cv2.IMREAD_COLOR, where)[..., ::-1].copy()
+    raise GeometryError(f"{where}: colour encoding '{row['encoding']}' is not supported")

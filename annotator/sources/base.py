@@ -1,0 +1,134 @@
+"""The one log-reader interface: ``LogSource`` with ``topics()``, ``metadata()`` and ``messages()``.
+
+Topic names are normalised to start with ``/`` (ROS 2 ``ros2 bag record`` writes them with one, some
+tools without); several connections of one topic are merged. Messages come in log-time order as
+decoded rosbags message objects (ROS 1 bags give ROS 1 field names: ``CameraInfo.K``, ``Header.seq``).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Literal
+
+from annotator.errors import LogError
+
+SourceFormat = Literal["mcap", "rosbag1", "rosbag2"]
+
+
+def normalize_topic(topic: str) -> str:
+    """``joint_states`` and ``/joint_states`` name the same topic; trailing slashes are dropped."""
+    t = topic.strip()
+    t = "/" + t.lstrip("/")
+    return t.rstrip("/") if len(t) > 1 else t
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    # The message type, e.g. "sensor_msgs/msg/JointState" (the first connection's when they differ).
+    msgtype: str
+    # Messages on the topic (summed over its connections), as the log's index reports them.
+    count: int
+    # Every message type seen on the topic's connections (one entry unless the log mixes types).
+    msgtypes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Message:
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    msg: Any
+
+
+class LogSource:
+    """A readable log. Use as a context manager; ``open_log`` picks the subclass from the content."""
+
+    format: SourceFormat
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        # Messages per topic decoded only after dropping trailing bytes beyond the message (real
+        # RealSense bags append 4 bytes to every Image); reported by ingest.
+        self.trimmed: dict[str, int] = {}
+
+    def topics(self) -> dict[str, TopicInfo]:
+        raise NotImplementedError
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """MCAP metadata records (name -> string map); bags have none."""
+        return {}
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
+        """Decoded messages of ``topics`` (all when None) in log-time order."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the file."""
+
+    def __enter__(self) -> LogSource:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------------------- helpers
+    def _resolve(self, topics: Iterable[str] | None) -> set[str] | None:
+        """The log's (normalised) names of the requested topics; unknown ones are ignored."""
+        if topics is None:
+            return None
+        return {normalize_topic(t) for t in topics}
+
+    def _note_trimmed(self, topic: str) -> None:
+        self.trimmed[topic] = self.trimmed.get(topic, 0) + 1
+
+
+def merge_topic(infos: dict[str, TopicInfo], topic: str, msgtype: str, count: int) -> None:
+    """Add one connection to ``infos`` (merging connections of one topic)."""
+    old = infos.get(topic)
+    if old is None:
+        infos[topic] = TopicInfo(msgtype, count, (msgtype,))
+        return
+    types = old.msgtypes if msgtype in old.msgtypes else (*old.msgtypes, msgtype)
+    infos[topic] = TopicInfo(old.msgtype, old.count + count, types)
+
+
+def decode(store: Any, data: bytes | memoryview, msgtype: str, ros1: bool) -> tuple[Any, bool]:
+    """Decode with a rosbags typestore; tolerate bytes after the end of the message.
+
+    Returns ``(message, trimmed)``; ``trimmed`` is True when trailing bytes were dropped. Anything else
+    that does not decode raises rosbags' ``SerdeError``.
+    """
+    from rosbags.serde import SerdeError
+
+    try:
+        if ros1:
+            return store.deserialize_ros1(data, msgtype), False
+        return store.deserialize_cdr(data, msgtype), False
+    except SerdeError as err:
+        if "size mismatch" not in str(err):
+            raise
+    msgdef = store.get_msgdef(msgtype)
+    try:
+        if ros1:
+            msg, pos = msgdef.deserialize_ros1(data, 0, msgdef.cls, store)
+            ok = pos <= len(data)
+        else:
+            little = bool(data[1])
+            func = msgdef.deserialize_cdr_le if little else msgdef.deserialize_cdr_be
+            msg, pos = func(data[4:], 0, msgdef.cls, store)
+            ok = pos + 4 <= len(data)
+    except (struct.error, UnicodeDecodeError, ValueError, IndexError) as exc:
+        raise SerdeError(f"Could not deserialize {msgtype!r}: {exc}") from exc
+    if not ok:  # pragma: no cover - the strict decoder would have raised struct.error
+        raise SerdeError(f"{msgtype!r}: message is shorter than its definition")
+    return msg, True
+
+
+def log_error(path: Path, what: str, hint: str) -> LogError:
+    return LogError(f"{path}: {what}; {hint}")

@@ -1,0 +1,598 @@
+"""The ingest stage: one log -> one episode's per-stream Parquet tables, camera_info, tf_static, metadata.
+
+``ingest_logs(logs, cfg, work)`` reads every configured topic in one pass over each log and writes
+``W/episodes/<ep>/ingest/`` (docs/ARCHITECTURE.md, "The work folder"):
+
+- ``streams/<stream>.parquet``: ``<camera>.rgb|depth|segmentation`` (schema ``ingest_image``, payloads
+  exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes),
+  ``<camera>.truth``, ``joint_state``, ``joint_command`` (``ingest_joints``), ``truth_object_poses``
+  (``ingest_poses``). One row per message in log order, written in row groups as they fill (64 images,
+  4096 joint or pose rows), so memory does not grow with the log's length.
+- ``camera_info.json``: the first CameraInfo of each camera (else ``[cameras.X] intrinsics``).
+- ``tf_static.json``: every transform of the tf_static topic (tf2_msgs/TFMessage or tf/tfMessage).
+- ``metadata.json``: the episode, the log, its topics, and the simulator's episode metadata.
+
+An episode whose completion marker matches the config (sections robot, cameras, streams) and the log
+(size + hash of its first and last MiB) is skipped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from annotator.config import PipelineConfig
+from annotator.errors import GeometryError, LogError, TopicError
+from annotator.workdir import Workdir, atomic_write_json
+
+STAGE = "ingest"
+CONFIG_SECTIONS = ("robot", "cameras", "streams")
+IMAGE_BATCH = 64
+ROW_BATCH = 4096
+
+IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+RAW_IMAGE_TYPES = ("sensor_msgs/msg/Image",)
+JOINT_TYPES = ("sensor_msgs/msg/JointState",)
+POSE_TYPES = ("geometry_msgs/msg/PoseArray",)
+INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
+TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
+STRING_TYPES = ("std_msgs/msg/String",)
+
+SCHEMA_OF_KIND = {"image": "ingest_image", "joints": "ingest_joints", "poses": "ingest_poses"}
+
+
+def episode_id(log: Path) -> str:
+    """The episode id of a log: its file (or bag folder) name without the suffix."""
+    return Path(Path(log).resolve().name).stem
+
+
+def log_hash(log: Path) -> str:
+    """Size and SHA-256 of the first and last MiB of every file of the log (a bag folder: sorted)."""
+    p = Path(log)
+    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+    h = hashlib.sha256()
+    for f in files:
+        size = f.stat().st_size
+        h.update(f"{f.relative_to(p) if p.is_dir() else f.name}:{size}\n".encode())
+        with open(f, "rb") as fh:
+            h.update(fh.read(1 << 20))
+            if size > 2 << 20:
+                fh.seek(size - (1 << 20))
+                h.update(fh.read(1 << 20))
+            elif size > 1 << 20:
+                h.update(fh.read())
+    return h.hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------- the plan of one log
+
+
+@dataclass(frozen=True)
+class StreamPlan:
+    name: str  # the ingest stream name, e.g. "head.rgb"
+    topic: str  # normalised topic
+    kind: str  # image | joints | poses
+    accepted: tuple[str, ...]
+    key: str  # the config key that names the topic, e.g. "[cameras.head] rgb"
+
+
+def stream_plans(cfg: PipelineConfig) -> list[StreamPlan]:
+    """Every stream the pipeline configures, each a required topic of the log."""
+    from annotator.sources import normalize_topic
+
+    plans: list[StreamPlan] = []
+    for cam_name, cam in cfg.cameras.items():
+        for kind, accepted in (
+            ("rgb", IMAGE_TYPES),
+            ("depth", IMAGE_TYPES),
+            ("segmentation", RAW_IMAGE_TYPES),
+        ):
+            topic = getattr(cam, kind)
+            if topic:
+                plans.append(
+                    StreamPlan(
+                        f"{cam_name}.{kind}",
+                        normalize_topic(topic),
+                        "image",
+                        accepted,
+                        f"[cameras.{cam_name}] {kind}",
+                    )
+                )
+        if cam.truth:
+            plans.append(
+                StreamPlan(
+                    f"{cam_name}.truth",
+                    normalize_topic(cam.truth),
+                    "joints",
+                    JOINT_TYPES,
+                    f"[cameras.{cam_name}] truth",
+                )
+            )
+    s = cfg.streams
+    for name, topic, kind, accepted in (
+        ("joint_state", s.joint_state, "joints", JOINT_TYPES),
+        ("joint_command", s.joint_command, "joints", JOINT_TYPES),
+        ("truth_object_poses", s.truth_object_poses, "poses", POSE_TYPES),
+    ):
+        if topic:
+            plans.append(StreamPlan(name, normalize_topic(topic), kind, accepted, f"[streams] {name}"))
+    return plans
+
+
+def _check_topic(
+    log: Path, cfg: PipelineConfig, topics: dict[str, Any], topic: str, key: str, accepted: tuple[str, ...]
+) -> None:
+    """TopicError unless ``topic`` is in the log, has messages and one of the ``accepted`` types."""
+    info = topics.get(topic)
+    if info is None:
+        import difflib
+
+        close = difflib.get_close_matches(topic, list(topics), n=3, cutoff=0.5)
+        hint = f" (similar: {', '.join(close)})" if close else f" ({len(topics)} topics in the log)"
+        raise TopicError(f"{log}: topic {topic} ({key}) is not in the log{hint}; fix {key} in {cfg.source}")
+    bad = [t for t in info.msgtypes if t not in accepted]
+    if bad:
+        raise TopicError(
+            f"{log}: topic {topic} ({key}) carries {bad[0]}, expected {' or '.join(accepted)}; "
+            f"point {key} in {cfg.source} at a topic of that type"
+        )
+    if info.count == 0:
+        raise TopicError(
+            f"{log}: topic {topic} ({key}) has no messages; record it or fix {key} in {cfg.source}"
+        )
+
+
+# ----------------------------------------------------------------------------- message -> row
+
+
+def _get(msg: Any, name: str) -> Any:
+    """A field, accepting the ROS 1 upper-case spelling (``K`` for ``k``)."""
+    try:
+        return getattr(msg, name)
+    except AttributeError:
+        return getattr(msg, name.upper())
+
+
+def _stamp_ns(header: Any) -> int:
+    t = header.stamp
+    return int(t.sec) * 1_000_000_000 + int(getattr(t, "nanosec", getattr(t, "nsec", 0)))
+
+
+def _bytes(data: Any) -> bytes:
+    if isinstance(data, np.ndarray):
+        return data.tobytes()
+    if isinstance(data, bytes | bytearray | memoryview):
+        return bytes(data)
+    return bytes(np.asarray(data, dtype=np.uint8))  # mcap_ros2 may give a list of ints
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's SOF marker, without decoding; None if not a JPEG."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            i += 1
+            continue
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # standalone markers
+            i += 2
+            continue
+        if marker == 0xD9:
+            return None
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                return None
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(width), int(height)
+        i += 2 + length
+    return None
+
+
+def png_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk; None if not a PNG."""
+    if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", data[16:24])
+    return int(width), int(height)
+
+
+def compressed_encoding(fmt: str, data: bytes) -> tuple[str, int, int] | None:
+    """(encoding, width, height) of a CompressedImage payload: jpeg | png | compresseddepth."""
+    size = jpeg_size(data)
+    if size is not None:
+        return "jpeg", *size
+    size = png_size(data)
+    if size is not None:
+        return "png", *size
+    if "compresseddepth" in fmt.lower().replace(" ", ""):  # image_transport: 12-byte header + PNG
+        size = png_size(data[12:])
+        if size is not None:
+            return "compresseddepth", *size
+    return None
+
+
+class StreamWriter:
+    """Rows of one stream, flushed to a ParquetWriter in row groups."""
+
+    def __init__(self, plan: StreamPlan, path: Path) -> None:
+        from annotator import schemas
+
+        self.plan = plan
+        self.path = path
+        self.schema = schemas.schema(SCHEMA_OF_KIND[plan.kind])
+        self.batch = IMAGE_BATCH if plan.kind == "image" else ROW_BATCH
+        self.cols: dict[str, list[Any]] = {f.name: [] for f in self.schema}
+        self.rows = 0
+        self.bytes = 0
+        self._writer: Any = None
+
+    def add(self, log: Path, log_time_ns: int, msg: Any) -> None:
+        row = getattr(self, f"_row_{self.plan.kind}")(log, msg)
+        row["log_time_ns"] = int(log_time_ns)
+        for k, v in row.items():
+            self.cols[k].append(v)
+        self.rows += 1
+        if len(self.cols["stamp_ns"]) >= self.batch:
+            self.flush()
+
+    def _row_image(self, log: Path, msg: Any) -> dict[str, Any]:
+        data = _bytes(msg.data)
+        where = f"{log}: topic {self.plan.topic}"
+        if msg.__msgtype__ == "sensor_msgs/msg/CompressedImage":
+            got = compressed_encoding(str(msg.format), data)
+            if got is None:
+                raise TopicError(
+                    f"{where}: a CompressedImage (format '{msg.format}') is neither JPEG nor PNG; "
+                    "only JPEG/PNG images can be ingested"
+                )
+            encoding, width, height = got
+            step = 0
+        else:
+            encoding, width, height, step = str(msg.encoding), int(msg.width), int(msg.height), int(msg.step)
+            need = height * step
+            if len(data) < need:
+                raise TopicError(
+                    f"{where}: an Image has {len(data)} data bytes, less than height*step = {need}; the log is corrupt"
+                )
+            data = data[:need]
+        self.bytes += len(data)
+        return {
+            "stamp_ns": _stamp_ns(msg.header),
+            "frame_id": str(msg.header.frame_id),
+            "encoding": encoding,
+            "width": width,
+            "height": height,
+            "step": step,
+            "data": data,
+        }
+
+    def _row_joints(self, log: Path, msg: Any) -> dict[str, Any]:
+        names = [str(n) for n in msg.name]
+        pos = np.asarray(msg.position, dtype=np.float64)
+        vel = np.asarray(msg.velocity, dtype=np.float64)
+        eff = np.asarray(msg.effort, dtype=np.float64)
+        if len(pos) != len(names):
+            raise TopicError(
+                f"{log}: topic {self.plan.topic}: a JointState has {len(names)} names but {len(pos)} positions"
+            )
+        return {
+            "stamp_ns": _stamp_ns(msg.header),
+            "frame_id": str(msg.header.frame_id),
+            "name": names,
+            "position": pos,
+            "velocity": vel,
+            "effort": eff,
+        }
+
+    def _row_poses(self, log: Path, msg: Any) -> dict[str, Any]:
+        pos = np.array([[p.position.x, p.position.y, p.position.z] for p in msg.poses], dtype=np.float64)
+        quat = np.array(
+            [[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in msg.poses],
+            dtype=np.float64,
+        )
+        return {
+            "stamp_ns": _stamp_ns(msg.header),
+            "frame_id": str(msg.header.frame_id),
+            "position": pos.reshape(-1, 3),
+            "orientation_xyzw": quat.reshape(-1, 4),
+        }
+
+    def _arrays(self) -> list[Any]:
+        import pyarrow as pa
+
+        out = []
+        for f in self.schema:
+            values = self.cols[f.name]
+            if (
+                f.name in ("position", "velocity", "effort", "orientation_xyzw")
+                and values
+                and isinstance(values[0], np.ndarray)
+            ):
+                out.append(_list_array(values, f.type))
+            else:
+                out.append(pa.array(values, type=f.type))
+        return out
+
+    def flush(self) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(self.path, self.schema, compression="zstd")
+        if self.cols["stamp_ns"]:
+            self._writer.write_table(pa.Table.from_arrays(self._arrays(), schema=self.schema))
+            for v in self.cols.values():
+                v.clear()
+
+    def close(self) -> None:
+        self.flush()
+        self._writer.close()
+
+
+def _list_array(values: list[np.ndarray], typ: Any) -> Any:
+    """A list<float64> or list<fixed_size_list<float64, N>> Arrow array from numpy rows (no Python floats)."""
+    import pyarrow as pa
+
+    lengths = np.fromiter((len(v) for v in values), dtype=np.int32, count=len(values))
+    offsets = np.zeros(len(values) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = (
+        np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1) for v in values])
+        if values
+        else np.zeros(0)
+    )
+    inner = typ.value_type
+    if pa.types.is_fixed_size_list(inner):
+        child: Any = pa.FixedSizeListArray.from_arrays(pa.array(flat, type=pa.float64()), inner.list_size)
+    else:
+        child = pa.array(flat, type=pa.float64())
+    return pa.ListArray.from_arrays(pa.array(offsets, type=pa.int32()), child, type=typ)
+
+
+# ----------------------------------------------------------------------------- side files
+
+
+def camera_record(msg: Any, topic: str) -> dict[str, Any]:
+    K = [float(x) for x in np.asarray(_get(msg, "k"), dtype=np.float64).reshape(-1)]
+    D = [float(x) for x in np.asarray(_get(msg, "d"), dtype=np.float64).reshape(-1)]
+    return {
+        "width": int(msg.width),
+        "height": int(msg.height),
+        "K": K,
+        "D": D,
+        "distortion_model": str(msg.distortion_model),
+        "frame_id": str(msg.header.frame_id),
+        "source": topic,
+    }
+
+
+def _usable_K(K: list[float]) -> bool:
+    return len(K) == 9 and K[0] > 0 and K[4] > 0
+
+
+def tf_records(msg: Any) -> list[dict[str, Any]]:
+    out = []
+    for ts in msg.transforms:
+        t, q = ts.transform.translation, ts.transform.rotation
+        out.append(
+            {
+                "parent": str(ts.header.frame_id).lstrip("/"),
+                "child": str(ts.child_frame_id).lstrip("/"),
+                "translation": [float(t.x), float(t.y), float(t.z)],
+                "rotation_xyzw": [float(q.x), float(q.y), float(q.z), float(q.w)],
+            }
+        )
+    return out
+
+
+def _parse_metadata_json(text: str, where: str) -> dict[str, Any]:
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise TopicError(f"{where}: the episode metadata is not JSON ({err.msg} at {err.pos})") from err
+    if not isinstance(data, dict):
+        raise TopicError(f"{where}: the episode metadata is JSON but not an object")
+    return data
+
+
+def _metadata_from_record(record: dict[str, str], where: str) -> dict[str, Any]:
+    """An MCAP metadata record as episode metadata: ``{"json": "<object>"}`` or one JSON value per key."""
+    if set(record) == {"json"}:
+        return _parse_metadata_json(record["json"], where)
+    out: dict[str, Any] = {}
+    for k, v in record.items():
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+@dataclass
+class _Episode:
+    log: Path
+    episode: str
+    writers: dict[str, StreamWriter] = field(default_factory=dict)
+
+
+def ingest_logs(
+    logs: Sequence[Path], cfg: PipelineConfig, work: Workdir
+) -> Iterator[tuple[str, dict[str, Any]]]:
+    """Ingest each log as one episode (id = file or folder stem); yield ``(episode, stats)``.
+
+    Stats carry ``skipped: True`` when the episode's marker was current and nothing was read.
+    """
+    work.save_pipeline(cfg)
+    seen: dict[str, Path] = {}
+    for log in logs:
+        log = Path(log)
+        ep = episode_id(log)
+        if ep in seen:
+            raise LogError(
+                f"{log}: episode id '{ep}' is also the id of {seen[ep]}; give the logs different names"
+            )
+        seen[ep] = log
+        if not log.exists():
+            raise LogError(
+                f"{log}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
+            )
+        config_hash = cfg.section_hash(*CONFIG_SECTIONS)
+        input_hash = log_hash(log)
+        if work.is_current(ep, STAGE, config_hash, input_hash):
+            rec = work.done_record(ep, STAGE) or {}
+            yield ep, {**rec.get("stats", {}), "skipped": True}
+            continue
+        stats = ingest_one(log, ep, cfg, work)
+        work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
+        yield ep, {**stats, "skipped": False}
+
+
+def ingest_one(log: Path, episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
+    """Read one log into ``W/episodes/<episode>/ingest`` (atomically); return the stats."""
+    from annotator.sources import normalize_topic, open_log
+
+    with open_log(log) as src:
+        topics = src.topics()
+        plans = stream_plans(cfg)
+        for p in plans:
+            _check_topic(log, cfg, topics, p.topic, p.key, p.accepted)
+
+        # the side topics: CameraInfo, tf_static, episode metadata
+        info_topics: dict[str, list[str]] = {}  # topic -> cameras
+        cameras: dict[str, dict[str, Any]] = {}
+        for cam_name, cam in cfg.cameras.items():
+            topic = normalize_topic(cam.info) if cam.info else ""
+            if topic and topic in topics and topics[topic].count > 0:
+                _check_topic(log, cfg, topics, topic, f"[cameras.{cam_name}] info", INFO_TYPES)
+                info_topics.setdefault(topic, []).append(cam_name)
+            elif not cam.intrinsics:
+                why = f"its info topic {topic} is not in the log" if topic else "no info topic is configured"
+                raise GeometryError(
+                    f"{log}: camera '{cam_name}' has no CameraInfo ({why}); add [cameras.{cam_name}] "
+                    f'info = "<CameraInfo topic>" or intrinsics = [fx, fy, cx, cy] to {cfg.source}'
+                )
+        tf_topic = normalize_topic(cfg.streams.tf_static) if cfg.streams.tf_static else ""
+        if tf_topic and tf_topic in topics and topics[tf_topic].count > 0:
+            _check_topic(log, cfg, topics, tf_topic, "[streams] tf_static", TF_TYPES)
+        else:
+            tf_topic = ""
+        md_topic = normalize_topic(cfg.streams.metadata) if cfg.streams.metadata else ""
+        if md_topic and md_topic in topics and topics[md_topic].count > 0:
+            _check_topic(log, cfg, topics, md_topic, "[streams] metadata", STRING_TYPES)
+        else:
+            md_topic = ""
+
+        by_topic: dict[str, list[StreamWriter]] = {}
+        tf: dict[tuple[str, str], dict[str, Any]] = {}
+        sim: dict[str, Any] = {}
+        first_image_size: dict[str, tuple[int, int]] = {}
+        with work.stage_output(episode, STAGE) as tmp:
+            (tmp / "streams").mkdir()
+            writers = [StreamWriter(p, tmp / "streams" / f"{p.name}.parquet") for p in plans]
+            for w in writers:
+                by_topic.setdefault(w.plan.topic, []).append(w)
+            wanted = set(by_topic) | set(info_topics) | ({tf_topic} - {""}) | ({md_topic} - {""})
+            first_time: int | None = None
+            last_time = 0
+            for m in src.messages(sorted(wanted)):
+                first_time = m.log_time_ns if first_time is None else first_time
+                last_time = m.log_time_ns
+                for w in by_topic.get(m.topic, ()):
+                    w.add(log, m.log_time_ns, m.msg)
+                    if (
+                        w.plan.kind == "image"
+                        and w.plan.name.endswith(".rgb")
+                        and w.plan.name not in first_image_size
+                    ):
+                        first_image_size[w.plan.name] = (w.cols["width"][-1], w.cols["height"][-1])
+                for cam_name in info_topics.get(m.topic, ()):
+                    if cam_name not in cameras:
+                        cameras[cam_name] = camera_record(m.msg, m.topic)
+                if m.topic == tf_topic:
+                    for tr in tf_records(m.msg):
+                        tf[(tr["parent"], tr["child"])] = tr
+                if m.topic == md_topic and not sim:
+                    sim = _parse_metadata_json(str(m.msg.data), f"{log}: topic {md_topic}")
+            for w in writers:
+                w.close()
+                if w.rows == 0:
+                    raise TopicError(
+                        f"{log}: topic {w.plan.topic} ({w.plan.key}) yielded no messages although the index lists "
+                        f"{topics[w.plan.topic].count}; the log is damaged - re-record or repair it"
+                    )
+
+            # cameras without a usable CameraInfo: the configured intrinsics
+            for cam_name, cam in cfg.cameras.items():
+                info = cameras.get(cam_name)
+                if info is not None and _usable_K(info["K"]):
+                    if info["width"] == 0 or info["height"] == 0:
+                        info["width"], info["height"] = first_image_size.get(f"{cam_name}.rgb", (0, 0))
+                    continue
+                if not cam.intrinsics:
+                    raise GeometryError(
+                        f"{log}: camera '{cam_name}': the CameraInfo on {cam.info} has no focal length (K = "
+                        f"{info['K'] if info else []}); add [cameras.{cam_name}] intrinsics = [fx, fy, cx, cy] to "
+                        f"{cfg.source}"
+                    )
+                fx, fy, cx, cy = cam.intrinsics
+                width, height = first_image_size.get(f"{cam_name}.rgb", (0, 0))
+                cameras[cam_name] = {
+                    "width": width,
+                    "height": height,
+                    "K": [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+                    "D": [0.0] * 5,
+                    "distortion_model": "plumb_bob",
+                    "frame_id": cam.frame,
+                    "source": "config",
+                }
+
+            records = src.metadata()
+            if not md_topic and records.get("episode"):
+                sim = _metadata_from_record(records["episode"], f"{log}: MCAP metadata 'episode'")
+            atomic_write_json(tmp / "camera_info.json", {c: cameras[c] for c in sorted(cameras)})
+            atomic_write_json(tmp / "tf_static.json", [tf[k] for k in sorted(tf)])
+            atomic_write_json(
+                tmp / "metadata.json",
+                {
+                    "episode": episode,
+                    "source_log": str(Path(log).resolve()),
+                    "format": src.format,
+                    "topics": {t: {"type": i.msgtype, "count": i.count} for t, i in sorted(topics.items())},
+                    "sim": sim,
+                    "log_metadata": records,
+                    "trimmed_messages": dict(sorted(src.trimmed.items())),
+                },
+            )
+        duration = (last_time - first_time) / 1e9 if first_time is not None else 0.0
+        stats: dict[str, Any] = {
+            "format": src.format,
+            "bytes": _log_size(log),
+            "seconds": round(duration, 3),
+            "messages": {w.plan.name: w.rows for w in writers},
+            "payload_bytes": sum(w.bytes for w in writers),
+            "tf_static": len(tf),
+        }
+        if src.trimmed:
+            stats["trimmed_messages"] = dict(sorted(src.trimmed.items()))
+        return stats
+
+
+def _log_size(log: Path) -> int:
+    p = Path(log)
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
