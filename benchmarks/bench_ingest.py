@@ -165,6 +165,7 @@ def main() -> None:
     ap.add_argument("--short-min", type=float, default=1.0)
     ap.add_argument("--long-min", type=float, default=10.0)
     ap.add_argument("--skip-sim", action="store_true", help="only the memory part")
+    ap.add_argument("--skip-memory", action="store_true", help="only the timing part")
     args = ap.parse_args()
 
     from annotator.config import load_pipeline
@@ -193,6 +194,11 @@ def main() -> None:
                 f"simulated {log.name}: {log.stat().st_size / 1e6:.1f} MB in {time.perf_counter() - t:.1f} s"
             )
             cfg = load_pipeline(ROOT / "pipelines" / "sim_food_preparation.toml")
+            import pyarrow as pa
+
+            t = time.perf_counter()
+            pa.array([0])  # pyarrow imports pandas on first use: a one-off per process, kept out of the ratio
+            print(f"pyarrow first use (imports pandas): {time.perf_counter() - t:.2f} s, once per process")
             bare_read(log)  # warm the page cache for everyone
             t = time.perf_counter()
             n, size = bare_read(log)
@@ -218,6 +224,9 @@ def main() -> None:
                 "stats_messages": stats["messages"],
             }
 
+        if args.skip_memory:
+            print(json.dumps(results, indent=1, default=str))
+            return
         toml = tmp / "bench.toml"
         toml.write_text(
             PIPELINE.format(urdf=ROOT / "sample_data" / "robots" / "bimanual_panda" / "bimanual_panda.urdf")

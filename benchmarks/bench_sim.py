@@ -60,18 +60,24 @@ def main() -> None:
                 seed=0,
                 out=tmp / res,
             )
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             (path,) = simulate(opts)
-            wall = time.perf_counter() - t0
-            rows.append((res, args.seconds, wall, args.seconds / wall, _size(path) / args.seconds / 1e6))
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            rows.append((res, args.seconds, wall, cpu, _size(path) / args.seconds / 1e6))
         print(
             f"simulator throughput ({args.format}, 3 RGB-D cameras + segmentation at 30 Hz, 150 Hz control)"
         )
-        print(f"{'resolution':>10} {'sim s':>6} {'wall s':>7} {'sim s / wall s':>15} {'MB per sim s':>13}")
-        for res, sim_s, wall, ratio, mb in rows:
-            print(f"{res:>10} {sim_s:>6.1f} {wall:>7.2f} {ratio:>15.3f} {mb:>13.2f}")
+        print(
+            f"{'resolution':>10} {'sim s':>6} {'wall s':>7} {'cpu s':>7} {'sim s/wall s':>13} {'sim s/cpu s':>12} "
+            f"{'MB/sim s':>9}"
+        )
+        for res, sim_s, wall, cpu, mb in rows:
+            print(
+                f"{res:>10} {sim_s:>6.1f} {wall:>7.2f} {cpu:>7.2f} {sim_s / wall:>13.3f} {sim_s / cpu:>12.3f} {mb:>9.2f}"
+            )
         if len(rows) > 1:
-            print(f"ratio {rows[0][0]} / {rows[1][0]} throughput: {rows[0][3] / rows[1][3]:.2f}x")
+            print(f"throughput {rows[0][0]} / {rows[1][0]}: {rows[1][2] / rows[0][2]:.2f}x (wall)")
+        print("cpu s counts every thread of this process (the EGL software rasteriser included)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

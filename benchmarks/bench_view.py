@@ -60,8 +60,16 @@ def main() -> None:
             else:
                 from annotator.sim.generate import SimOptions, simulate
 
-                opts = SimOptions.parse(task=args.task, variant=1, episodes=1, seconds=args.seconds,
-                                        resolution=args.resolution, fmt="mcap", seed=0, out=tmp / "logs")
+                opts = SimOptions.parse(
+                    task=args.task,
+                    variant=1,
+                    episodes=1,
+                    seconds=args.seconds,
+                    resolution=args.resolution,
+                    fmt="mcap",
+                    seed=0,
+                    out=tmp / "logs",
+                )
                 (log,) = simulate(opts)
         work = Workdir(tmp / "work")
         ((episode, _),) = list(ingest_logs([log], cfg, work))
@@ -90,16 +98,22 @@ def main() -> None:
         bare, load, logt = min(t_bare), min(t_load), min(t_log)
         duration = (ep.stamp_ns[-1] - ep.stamp_ns[0]) / 1e9 if ep.num_frames > 1 else 0.0
         work_mb = sum(p.stat().st_size for p in ep_dir.rglob("*") if p.is_file()) / 1e6
-        print(f"episode {episode}: {ep.num_frames} frames, {duration:.2f} s, cameras "
-              f"{', '.join(c.name for c in ep.cameras)}, stages {', '.join(ep.stages)}")
+        print(
+            f"episode {episode}: {ep.num_frames} frames, {duration:.2f} s, cameras "
+            f"{', '.join(c.name for c in ep.cameras)}, stages {', '.join(ep.stages)}"
+        )
         print(f"bare read of the work folder   {bare * 1e3:8.1f} ms  ({nbytes / 1e6:.1f} MB in memory)")
         print(f"load EpisodeView               {load * 1e3:8.1f} ms  ({load / bare:.2f}x the bare read)")
         print(f"log + write .rrd               {logt * 1e3:8.1f} ms  ({logt / bare:.2f}x the bare read)")
         total = load + logt
-        print(f"annotate view --save (total)   {total * 1e3:8.1f} ms  ({total / bare:.2f}x the bare read, "
-              f"{duration / total if total else 0:.1f}x real time)")
-        print(f"sizes: work folder {work_mb:.1f} MB, .rrd {out.stat().st_size / 1e6:.1f} MB "
-              f"({out.stat().st_size / 1e6 / work_mb:.2f}x)")
+        print(
+            f"annotate view --save (total)   {total * 1e3:8.1f} ms  ({total / bare:.2f}x the bare read, "
+            f"{duration / total if total else 0:.1f}x real time)"
+        )
+        print(
+            f"sizes: work folder {work_mb:.1f} MB, .rrd {out.stat().st_size / 1e6:.1f} MB "
+            f"({out.stat().st_size / 1e6 / work_mb:.2f}x)"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

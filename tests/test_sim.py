@@ -410,7 +410,8 @@ def test_variant1_both_targets_picked_and_placed_on_the_plate(sim_log: Callable[
 
 
 def test_variant3_nothing_is_grasped(sim_log: Callable[..., Path]) -> None:
-    _types, msgs, _meta, _p = read_mcap(sim_log(variant=3))
+    # 5 s: the arms are back home by 4.6 s
+    _types, msgs, _meta, _p = read_mcap(sim_log(variant=3, seconds=5.0))
     md = metadata_of(msgs)
     assert md["assignments"] == {}
     assert sorted(md["objects_present"]) == ["egg", "tomato"]
@@ -432,7 +433,7 @@ def test_bags_read_back_with_anyreader(fmt: str, sim_log: Callable[..., Path]) -
 
     from annotator import rosmsg
 
-    path = sim_log(fmt=fmt, seconds=2.0)
+    path = sim_log(fmt=fmt, seconds=1.0)
     assert path.is_dir() if fmt == "rosbag2" else path.suffix == ".bag"
     counts: dict[str, int] = defaultdict(int)
     stamps: dict[str, list[int]] = defaultdict(list)
@@ -455,8 +456,8 @@ def test_bags_read_back_with_anyreader(fmt: str, sim_log: Callable[..., Path]) -
     for c in CAMS:
         assert counts[f"/{c}/color/image_raw/compressed"] + len(md["dropped_frames"][c]) == md["renders"][c]
         assert counts[f"/sim/{c}/truth"] == md["renders"][c]
-    assert counts["/joint_states"] == counts["/joint_commands"] == 301
-    assert md["renders"]["head"] == 60 or md["renders"]["head"] == 59
+    assert counts["/joint_states"] == counts["/joint_commands"] == 151
+    assert md["renders"]["head"] in (29, 30)
 
 
 def test_same_options_give_identical_logs_and_seeds_differ(tmp_path: Path) -> None:

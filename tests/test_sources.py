@@ -207,3 +207,19 @@ def test_normalize_topic() -> None:
     assert normalize_topic("joint_states") == "/joint_states"
     assert normalize_topic("//a/b/") == "/a/b"
     assert normalize_topic("/") == "/"
+
+
+def test_rosbag2_folder_with_mcap_storage(tmp_path: Path) -> None:
+    """A ROS 2 bag folder whose storage is MCAP (what `ros2 bag record -s mcap` writes) reads as rosbag2."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    path = tmp_path / "bag_mcap"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/js", "sensor_msgs/msg/JointState", typestore=rosmsg.TYPESTORE)
+        for i in range(5):
+            w.write(conn, 50 + i, rosmsg.serialize(rosmsg.joint_state(i, ["j"], [i / 2])))
+    assert sorted(p.suffix for p in path.iterdir()) == [".mcap", ".yaml"]
+    with open_log(path) as log:
+        assert log.format == "rosbag2"
+        got = [(m.log_time_ns, float(m.msg.position[0])) for m in log.messages(["js"])]
+    assert got == [(50 + i, i / 2) for i in range(5)]

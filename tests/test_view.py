@@ -52,14 +52,20 @@ def by_frame(batches: list[pa.RecordBatch], component: str) -> dict[int, Any]:
     out: dict[int, Any] = {}
     for rb in batches:
         if component in rb.schema.names and FRAME_TIMELINE in rb.schema.names:
-            for f, v in zip(rb.column(FRAME_TIMELINE).to_pylist(), rb.column(component).to_pylist(), strict=True):
+            for f, v in zip(
+                rb.column(FRAME_TIMELINE).to_pylist(), rb.column(component).to_pylist(), strict=True
+            ):
                 out[int(f)] = v
     return out
 
 
 def static_value(batches: list[pa.RecordBatch], component: str) -> Any:
     for rb in batches:
-        if component in rb.schema.names and FRAME_TIMELINE not in rb.schema.names and CLOCK_TIMELINE not in rb.schema.names:
+        if (
+            component in rb.schema.names
+            and FRAME_TIMELINE not in rb.schema.names
+            and CLOCK_TIMELINE not in rb.schema.names
+        ):
             return rb.column(component).to_pylist()[0]
     raise AssertionError(f"no static {component}")
 
@@ -96,42 +102,100 @@ def synthetic_episode(frames: int = 24) -> EpisodeView:
     T = np.tile(np.eye(4), (frames, 1, 1))
     T[:, :3, 3] = np.stack([0.1 + 0.01 * fi, np.zeros(frames), np.full(frames, 0.5)], axis=1)
     shown = fi[fi % 4 != 1]  # some frames dropped
-    head = CameraView("head", K, 16, 12, shown, tuple(jpgs[i] for i in shown), ("image/jpeg",) * len(shown),
-                      T_base_cam=T, depth_frames=shown, depth=tuple(np.full((12, 16), 700 + i, np.uint16) for i in shown),
-                      depth_meter=1000.0)
+    head = CameraView(
+        "head",
+        K,
+        16,
+        12,
+        shown,
+        tuple(jpgs[i] for i in shown),
+        ("image/jpeg",) * len(shown),
+        T_base_cam=T,
+        depth_frames=shown,
+        depth=tuple(np.full((12, 16), 700 + i, np.uint16) for i in shown),
+        depth_meter=1000.0,
+    )
     wrist = CameraView("left_wrist", K, 16, 12, fi, jpgs, ("image/jpeg",) * frames)
     graphs = []
     for f in fi:
-        pos = np.array([[0, 0, 0.1], [0, 0, 0.3], [0.2, 0, 0.3], [0.4, 0, 0.2 + 0.01 * f], [0.5, 0.1, 0.0],
-                        [0.5, -0.1, 0.02 * f]])
+        pos = np.array(
+            [
+                [0, 0, 0.1],
+                [0, 0, 0.3],
+                [0.2, 0, 0.3],
+                [0.4, 0, 0.2 + 0.01 * f],
+                [0.5, 0.1, 0.0],
+                [0.5, -0.1, 0.02 * f],
+            ]
+        )
         bad = f % 5 == 0
-        graphs.append(GraphFrame(
-            pos, ("joint", "joint", "joint", "end_effector", "object", "object"),
-            ("j1", "j2", "j3", "ee", "fish", "pepper"), np.array([1, 1, 1, 1, 1, not bad], bool),
-            ("", "", "", "", "", "depth out of range" if bad else ""),
-            np.array([[0, 1], [1, 2], [2, 3], [3, 4], [3, 5]], np.int32),
-            ({"label": "fish", "score": 0.9, "bbox": [1.0, 1.0, 5.0, 5.0], "valid": True},
-             {"label": "pepper", "score": 0.8, "bbox": [8.0, 2.0, 12.0, 6.0], "valid": not bad, "reason": "depth"})))
+        graphs.append(
+            GraphFrame(
+                pos,
+                ("joint", "joint", "joint", "end_effector", "object", "object"),
+                ("j1", "j2", "j3", "ee", "fish", "pepper"),
+                np.array([1, 1, 1, 1, 1, not bad], bool),
+                ("", "", "", "", "", "depth out of range" if bad else ""),
+                np.array([[0, 1], [1, 2], [2, 3], [3, 4], [3, 5]], np.int32),
+                (
+                    {"label": "fish", "score": 0.9, "bbox": [1.0, 1.0, 5.0, 5.0], "valid": True},
+                    {
+                        "label": "pepper",
+                        "score": 0.8,
+                        "bbox": [8.0, 2.0, 12.0, 6.0],
+                        "valid": not bad,
+                        "reason": "depth",
+                    },
+                ),
+            )
+        )
     records = []
     for f in fi:
         tp, tpp = min((f // 5) * 5 + 5, frames - 1), min(f + 5, frames - 1)
-        records.append({
-            "frame_index": int(f), "future_frame": int(tp), "future_state_frame": int(tpp),
-            "future_objects": [{"label": "fish", "position": [0.5, 0.12, 0.01], "bbox": [1.0, 1.0, 5.0, 5.0]},
-                               {"label": "egg", "position": None, "bbox": None}],
-            "future_state": {"joint_names": list(WX_JOINTS), "joints": [*(state[tpp] + 0.01).tolist()[:5], None],
-                             "end_effectors": [{"arm": "left", "name": "ee", "position": [0.4, 0.0, 0.3]}]},
-        })
+        records.append(
+            {
+                "frame_index": int(f),
+                "future_frame": int(tp),
+                "future_state_frame": int(tpp),
+                "future_objects": [
+                    {"label": "fish", "position": [0.5, 0.12, 0.01], "bbox": [1.0, 1.0, 5.0, 5.0]},
+                    {"label": "egg", "position": None, "bbox": None},
+                ],
+                "future_state": {
+                    "joint_names": list(WX_JOINTS),
+                    "joints": [*(state[tpp] + 0.01).tolist()[:5], None],
+                    "end_effectors": [{"arm": "left", "name": "ee", "position": [0.4, 0.0, 0.3]}],
+                },
+            }
+        )
     return EpisodeView(
-        episode="synthetic", source="memory", base_frame="wx200/base_link", joint_names=WX_JOINTS, frame_index=fi,
-        stamp_ns=stamps, state=state, command=state + 0.01, frame_valid=fi % 7 != 0, cameras=(head, wrist),
-        joint_streams=(JointSeries("state", stamps[0] + np.arange(frames * 5) * 6_666_667,
-                                   np.repeat(np.nan_to_num(state), 5, axis=0)),),
-        alignment=(AlignSeries("left_wrist.rgb", np.where(fi % 4 == 1, np.nan, (fi - 12) * 1e6), fi % 4 != 1),),
+        episode="synthetic",
+        source="memory",
+        base_frame="wx200/base_link",
+        joint_names=WX_JOINTS,
+        frame_index=fi,
+        stamp_ns=stamps,
+        state=state,
+        command=state + 0.01,
+        frame_valid=fi % 7 != 0,
+        cameras=(head, wrist),
+        joint_streams=(
+            JointSeries(
+                "state",
+                stamps[0] + np.arange(frames * 5) * 6_666_667,
+                np.repeat(np.nan_to_num(state), 5, axis=0),
+            ),
+        ),
+        alignment=(
+            AlignSeries("left_wrist.rgb", np.where(fi % 4 == 1, np.nan, (fi - 12) * 1e6), fi % 4 != 1),
+        ),
         graph=GraphView(fi.copy(), tuple(graphs)),
         cot=CotView(fi.copy(), tuple(f"SCENE: frame {f}" for f in fi), tuple(records)),
-        align_report=json.dumps({"frames": frames}), delta_t=5, urdf=WX200 if WX200.is_file() else None,
-        graph_camera="head", stages=("ingest", "align", "graph", "cot"),
+        align_report=json.dumps({"frames": frames}),
+        delta_t=5,
+        urdf=WX200 if WX200.is_file() else None,
+        graph_camera="head",
+        stages=("ingest", "align", "graph", "cot"),
     )
 
 
@@ -158,7 +222,9 @@ def test_synthetic_recording_round_trip(tmp_path: Path) -> None:
     # the camera pose per frame
     tr = by_frame(got["/world/cameras/head"], "Transform3D:translation")
     assert head.T_base_cam is not None
-    np.testing.assert_allclose(np.array([tr[f] for f in range(F)]).reshape(F, 3), head.T_base_cam[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(
+        np.array([tr[f] for f in range(F)]).reshape(F, 3), head.T_base_cam[:, :3, 3], atol=1e-6
+    )
     # the graph: positions exactly as stored (float32), invalid nodes marked with their reason
     assert ep.graph is not None
     robot = by_frame(got["/world/graph/robot_nodes"], "Points3D:positions")
@@ -185,7 +251,9 @@ def test_synthetic_recording_round_trip(tmp_path: Path) -> None:
     assert "/timeseries/joints/left_finger/imagined" not in got  # a null joint is not invented
     # time series: the 150 Hz stream on the clock timeline only, flagged alignment frames marked
     s150 = got["/timeseries/joints/waist/state"]
-    assert temporal_rows(s150) == F * 5 and all(FRAME_TIMELINE not in rb.schema.names for rb in s150 if rb.num_rows > 1)
+    assert temporal_rows(s150) == F * 5 and all(
+        FRAME_TIMELINE not in rb.schema.names for rb in s150 if rb.num_rows > 1
+    )
     flagged = by_frame(got["/timeseries/align/left_wrist.rgb/flagged"], "Scalars:scalars")
     assert sorted(flagged) == [f for f in range(F) if f % 4 == 1]
     assert sorted(by_frame(got["/timeseries/align/frame_invalid"], "Scalars:scalars")) == [0, 7, 14, 21]
@@ -199,7 +267,9 @@ def test_robot_model_is_posed_from_joint_states(tmp_path: Path) -> None:
     ep = synthetic_episode()
     assert ep.state is not None
     got = save(ep, tmp_path / "robot.rrd")
-    assert any(p.startswith("/world/wx200/visual_geometries/") for p in got)  # the URDF's geometry, under world
+    assert any(
+        p.startswith("/world/wx200/visual_geometries/") for p in got
+    )  # the URDF's geometry, under world
     quats = by_frame(got["/world/robot/joints/waist"], "Transform3D:quaternion")
     parents = by_frame(got["/world/robot/joints/waist"], "Transform3D:parent_frame")
     assert sorted(quats) == [f for f in range(ep.num_frames) if f != 3]  # no pose at the invalid frame
@@ -245,14 +315,29 @@ def test_options_are_checked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
 
 
 EXPECTED_ENTITIES = [
-    "/world", "/world/robot/tf_static",
-    *[f"/world/cameras/{c}{s}" for c in ("head", "left_wrist", "right_wrist") for s in ("", "/image", "/image/rgb")],
-    "/world/cameras/head/image/depth", "/world/cameras/head/image/detections", "/world/cameras/head/image/future_boxes",
-    "/world/graph/robot_nodes", "/world/graph/object_nodes", "/world/graph/invalid_nodes",
-    "/world/graph/kinematic_edges", "/world/graph/object_edges",
-    "/world/future/objects_imagined", "/world/future/objects_actual", "/world/future/end_effectors_imagined",
-    "/world/future/end_effectors_actual", "/world/future/offsets",
-    "/text/cot", "/text/alignment_report", "/timeseries/align/head.rgb/abs_dt_ms",
+    "/world",
+    "/world/robot/tf_static",
+    *[
+        f"/world/cameras/{c}{s}"
+        for c in ("head", "left_wrist", "right_wrist")
+        for s in ("", "/image", "/image/rgb")
+    ],
+    "/world/cameras/head/image/depth",
+    "/world/cameras/head/image/detections",
+    "/world/cameras/head/image/future_boxes",
+    "/world/graph/robot_nodes",
+    "/world/graph/object_nodes",
+    "/world/graph/invalid_nodes",
+    "/world/graph/kinematic_edges",
+    "/world/graph/object_edges",
+    "/world/future/objects_imagined",
+    "/world/future/objects_actual",
+    "/world/future/end_effectors_imagined",
+    "/world/future/end_effectors_actual",
+    "/world/future/offsets",
+    "/text/cot",
+    "/text/alignment_report",
+    "/timeseries/align/head.rgb/abs_dt_ms",
 ]
 
 
@@ -283,16 +368,30 @@ def test_view_work_folder_against_the_stages(staged_work: Any, tmp_path: Path) -
     F = frames.num_rows
     # frames per entity: one image per matched frame and camera, the graph and CoT on every frame
     for cam in cfg.cameras:
-        matched = [f for f, r in zip(frames.column("frame_index").to_pylist(),
-                                     frames.column(f"{cam}.rgb.row").to_pylist(), strict=True) if r is not None]
+        matched = [
+            f
+            for f, r in zip(
+                frames.column("frame_index").to_pylist(),
+                frames.column(f"{cam}.rgb.row").to_pylist(),
+                strict=True,
+            )
+            if r is not None
+        ]
         assert sorted(by_frame(got[f"/world/cameras/{cam}/image/rgb"], "EncodedImage:blob")) == matched
     depth = by_frame(got["/world/cameras/head/image/depth"], "DepthImage:meter")
     assert len(depth) == sum(r is not None for r in frames.column("head.depth.row").to_pylist())
     assert set(np.ravel(list(depth.values()))) == {1000.0}  # uint16 mm with its metre scale
     fmt = by_frame(got["/world/cameras/head/image/depth"], "DepthImage:format")
     info = json.loads((ep_dir / "ingest" / "camera_info.json").read_text())
-    assert all(v[0]["width"] == info["head"]["width"] and v[0]["height"] == info["head"]["height"] for v in fmt.values())
-    K = np.asarray(static_value(got["/world/cameras/head/image"], "Pinhole:image_from_camera")).reshape(3, 3).T
+    assert all(
+        v[0]["width"] == info["head"]["width"] and v[0]["height"] == info["head"]["height"]
+        for v in fmt.values()
+    )
+    K = (
+        np.asarray(static_value(got["/world/cameras/head/image"], "Pinhole:image_from_camera"))
+        .reshape(3, 3)
+        .T
+    )
     np.testing.assert_allclose(K, np.asarray(info["head"]["K"]).reshape(3, 3), rtol=1e-6)
     for name in ("robot_nodes", "object_nodes", "kinematic_edges", "text_cot"):
         path = "/text/cot" if name == "text_cot" else f"/world/graph/{name}"
@@ -310,22 +409,47 @@ def test_view_work_folder_against_the_stages(staged_work: Any, tmp_path: Path) -
         is_robot = np.isin(types, ("joint", "end_effector"))
         finite = np.isfinite(pos).all(axis=1)
         f = row["frame_index"]
-        np.testing.assert_allclose(np.asarray(robot[f]).reshape(-1, 3), pos[is_robot & finite], rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(np.asarray(objs[f]).reshape(-1, 3), pos[~is_robot & finite], rtol=1e-6, atol=1e-6)
-        T = next(np.asarray(p["T_base_cam"]).reshape(4, 4) for p in row["camera_poses"] if p["camera"] == "left_wrist")
-        np.testing.assert_allclose(np.ravel(wrist[f]), T[:3, 3], atol=1e-6)  # the wrist camera moves with the arm
+        np.testing.assert_allclose(
+            np.asarray(robot[f]).reshape(-1, 3), pos[is_robot & finite], rtol=1e-6, atol=1e-6
+        )
+        np.testing.assert_allclose(
+            np.asarray(objs[f]).reshape(-1, 3), pos[~is_robot & finite], rtol=1e-6, atol=1e-6
+        )
+        T = next(
+            np.asarray(p["T_base_cam"]).reshape(4, 4)
+            for p in row["camera_poses"]
+            if p["camera"] == "left_wrist"
+        )
+        np.testing.assert_allclose(
+            np.ravel(wrist[f]), T[:3, 3], atol=1e-6
+        )  # the wrist camera moves with the arm
     # the CoT's imagined future is the record's, drawn at t beside the graph at t'
     imagined = by_frame(got["/world/future/objects_imagined"], "Points3D:positions")
     for row in cot[::17]:
         rec = json.loads(row["json"])
         want = [o["position"] for o in rec["future_objects"] if o["position"] is not None]
-        np.testing.assert_allclose(np.asarray(imagined.get(row["frame_index"], [])).reshape(-1, 3),
-                                   np.asarray(want).reshape(-1, 3), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(imagined.get(row["frame_index"], [])).reshape(-1, 3),
+            np.asarray(want).reshape(-1, 3),
+            rtol=1e-6,
+            atol=1e-6,
+        )
     # the simulator's truth, at the frames align matched it to
     truth = by_frame(got["/world/truth/objects"], "Boxes3D:centers")
-    true_pos = pq.read_table(ep_dir / "ingest" / "streams" / "truth_object_poses.parquet").column("position").to_pylist()
-    matched_truth = [(f, r) for f, r in zip(frames.column("frame_index").to_pylist(),
-                                            frames.column("truth_object_poses.row").to_pylist(), strict=True) if r is not None]
+    true_pos = (
+        pq.read_table(ep_dir / "ingest" / "streams" / "truth_object_poses.parquet")
+        .column("position")
+        .to_pylist()
+    )
+    matched_truth = [
+        (f, r)
+        for f, r in zip(
+            frames.column("frame_index").to_pylist(),
+            frames.column("truth_object_poses.row").to_pylist(),
+            strict=True,
+        )
+        if r is not None
+    ]
     assert sorted(truth) == [f for f, _ in matched_truth]
     for f, r in matched_truth[::13]:
         np.testing.assert_allclose(np.asarray(truth[f]).reshape(-1, 3), true_pos[r], atol=1e-6)
@@ -355,8 +479,12 @@ def test_view_shards(staged_work: Any, tmp_path: Path) -> None:
     for r in rows[::11]:
         pos = np.asarray(r["graph.node_positions"])
         is_robot = np.isin(r["graph.node_types"], ("joint", "end_effector"))
-        np.testing.assert_allclose(np.asarray(robot[r["frame_index"]]).reshape(-1, 3), pos[is_robot], rtol=1e-6)
-        np.testing.assert_allclose(np.asarray(objs[r["frame_index"]]).reshape(-1, 3), pos[~is_robot], rtol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(robot[r["frame_index"]]).reshape(-1, 3), pos[is_robot], rtol=1e-6
+        )
+        np.testing.assert_allclose(
+            np.asarray(objs[r["frame_index"]]).reshape(-1, 3), pos[~is_robot], rtol=1e-6
+        )
         assert bytes(head[r["frame_index"]][0]) == r["observation.images.head"]
     with pytest.raises(AnnotatorError, match="no episode '7'"):
         view_episode(ViewOptions(shards=shards, episode="7", save=tmp_path / "t.rrd"))
@@ -376,3 +504,45 @@ def test_view_before_graph_poses_cameras_by_kinematics(staged_work: Any, tmp_pat
     assert temporal_rows(got["/world/cameras/left_wrist"]) > 0
     head = by_frame(got["/world/cameras/head"], "Transform3D:translation")
     assert len({tuple(np.round(np.ravel(v), 6)) for v in head.values()}) == 1  # fixed on the torso
+
+
+def test_connect_streams_to_a_running_viewer(tmp_path: Path) -> None:
+    """--connect: a headless Rerun server (`rerun --save`, the viewer's gRPC endpoint) receives everything."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+    import warnings
+
+    from annotator.view import _listening
+
+    rerun = Path(sys.executable).with_name("rerun")
+    if not rerun.is_file():
+        pytest.skip("the rerun executable is not installed next to python")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "received.rrd"
+    server = subprocess.Popen(
+        [str(rerun), "--port", str(port), "--bind", "127.0.0.1", "--save", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while not _listening(port) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        ep = synthetic_episode(8)
+        rec = open_recording(ep, ViewOptions(work=tmp_path, connect=f"rerun+http://127.0.0.1:{port}/proxy"))
+        record_episode(rec, ep)
+        rec.flush()
+        rec.disconnect()
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a streamed .rrd has no footer
+        got = read_rrd(out)
+    assert temporal_rows(got["/world/graph/robot_nodes"]) == 8
+    assert temporal_rows(got["/world/cameras/head/image/rgb"]) == len(ep.cameras[0].image_frames)

@@ -164,8 +164,8 @@ def _detected_gripper(dets: list[dict[str, Any]], ee: str, uv: np.ndarray) -> np
 
 def calibration_report(work: Any, cfg: PipelineConfig, episode: str) -> CalibrationReport:
     """``annotate calibrate``: the check on one episode's align and ingest outputs (no graph needed)."""
-    from annotator.perception.detectors import make_detector
-    from annotator.stages.graph import build_graphs, load_episode
+    from annotator.perception.detectors import DetectorInput, make_detector
+    from annotator.stages.graph import frame_images, load_episode
 
     inp = load_episode(episode, cfg, work)
     dets = None
@@ -175,6 +175,11 @@ def calibration_report(work: Any, cfg: PipelineConfig, episode: str) -> Calibrat
         classes = tuple(dict.fromkeys([*cfg.graph.classes, *names]))
         cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, classes=classes))
         detector = make_detector(cfg, inp.metadata, episode, str(inp.ingest_dir / "metadata.json"))
-        cols, _stats = build_graphs(inp, cfg, detector)
-        dets = cols["detections"]
+        images = frame_images(inp, cfg, cfg.graph.camera)
+        dets = []
+        for f in range(len(inp.frame_index)):
+            im = images(f)
+            found = detector.detect(DetectorInput(episode, cfg.graph.camera, int(inp.frame_index[f]), im.stamp_ns,
+                                                  im.width, im.height, im.rgb, im.segmentation))
+            dets.append([{"label": d.label, "bbox": list(d.bbox)} for d in found if d.score >= cfg.graph.min_score])
     return calibration_check(inp, cfg, detections=dets)

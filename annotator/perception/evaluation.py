@@ -99,7 +99,7 @@ def evaluate_objects(work: Any, episode: str) -> Evaluation:
             if not mine:
                 missed += 1
                 continue
-            d = [np.linalg.norm(np.asarray(pos[f][k]) - truth) if val[f][k] else np.inf for k in mine]
+            d = np.array([np.linalg.norm(np.asarray(pos[f][k]) - truth) if val[f][k] else np.inf for k in mine])
             k = int(np.argmin(d))
             unmatched += len(mine) - 1
             ok = bool(np.isfinite(d[k]))

@@ -206,6 +206,7 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
 
     from annotator import rosmsg
     from annotator.sim import teleop
+    from annotator.sim.render import SceneRenderer
     from annotator.sim.scene import ARM_JOINTS, ARMS, CAMERAS, CONTROL_HZ, PHYSICS_HZ, ZFAR_M, build_scene
     from annotator.sim.tasks import get_task, sample_layout
     from annotator.sim.writers import open_log_writer
@@ -305,7 +306,7 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
         schedule += [(int(s), 1 + ci, c, n) for n, s in enumerate(clocks[c].steps)]
     schedule.sort()
 
-    renderer = mujoco.Renderer(model, opts.height, opts.width)
+    renderer = SceneRenderer(model, opts.width, opts.height)
     events = list(plan.events)
     path = opts.log_path(index)
     with open_log_writer(path, opts.fmt, opts.compression) as writer:  # type: ignore[arg-type]
@@ -443,20 +444,13 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
 def render_camera(
     renderer: Any, data: Any, scene: Any, cam: str, zfar_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RGB (H, W, 3) uint8, depth uint16 millimetres (0 = no return) and instance ids uint16."""
-    import mujoco
+    """RGB (H, W, 3) uint8, depth uint16 millimetres (0 = no return) and instance ids uint16.
 
-    renderer.update_scene(data, camera=scene.camera_ids[cam])
-    rgb = renderer.render().copy()
-    renderer.enable_depth_rendering()
-    depth = renderer.render()
-    renderer.disable_depth_rendering()
-    renderer.enable_segmentation_rendering()
-    seg = renderer.render()
-    renderer.disable_segmentation_rendering()
+    ``renderer`` is an ``annotator.sim.render.SceneRenderer`` of the scene's model.
+    """
+    rgb, depth, geom = renderer.render(data, scene.camera_ids[cam])
     mm = np.rint(depth.astype(np.float64) * 1000.0)
     mm[(depth >= zfar_m * 0.999) | ~np.isfinite(depth)] = 0
     depth_mm = np.clip(mm, 0, 65535).astype(np.uint16)
-    geom = np.where(seg[:, :, 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[:, :, 0], -1)
-    ids = scene.seg_lut[geom]
+    ids = scene.seg_lut[geom]  # geom -1 (background) maps to the table's last entry, 0
     return rgb, depth_mm, ids.astype(np.uint16)

@@ -271,7 +271,7 @@ def build_graphs(inp: EpisodeInputs, cfg: PipelineConfig, detector: Any) -> tupl
             node = len(positions)
             ok, why = est.valid, est.reason
             p_base = np.full(3, np.nan)
-            method = g.depth
+            method: str = g.depth
             if ok and not pose_ok:
                 ok, why = False, "no camera pose at this frame (joint state missing)"
             if ok:

@@ -53,7 +53,9 @@ class ViewOptions:
         if self.save is not None and self.save.suffix != ".rrd":
             raise ViewError(f"{self.save}: --save needs a file name ending in .rrd")
         if not _MEMORY.match(self.memory_limit.strip()):
-            raise ViewError(f"annotate view: --memory-limit '{self.memory_limit}' is not a size like 2GB, 512MB or 50%")
+            raise ViewError(
+                f"annotate view: --memory-limit '{self.memory_limit}' is not a size like 2GB, 512MB or 50%"
+            )
 
 
 def load_episode(opts: ViewOptions) -> EpisodeView:
@@ -66,17 +68,23 @@ def load_episode(opts: ViewOptions) -> EpisodeView:
         cfg = work.load_pipeline()
         eps = work.episodes()
         if not eps:
-            raise WorkdirError(f"{opts.work}: no ingested episodes; run 'annotate ingest LOG --pipeline P.toml "
-                               f"--work {opts.work}' first")
+            raise WorkdirError(
+                f"{opts.work}: no ingested episodes; run 'annotate ingest LOG --pipeline P.toml "
+                f"--work {opts.work}' first"
+            )
         if opts.episode is None:
             if len(eps) > 1:
-                raise ViewError(f"{opts.work}: {len(eps)} episodes; pick one with --episode "
-                                f"({', '.join(eps[:5])}{', ...' if len(eps) > 5 else ''})")
+                raise ViewError(
+                    f"{opts.work}: {len(eps)} episodes; pick one with --episode "
+                    f"({', '.join(eps[:5])}{', ...' if len(eps) > 5 else ''})"
+                )
             episode = eps[0]
         elif opts.episode in eps:
             episode = opts.episode
         else:
-            raise ViewError(f"{opts.work}: episode '{opts.episode}' is not ingested (known: {', '.join(eps[:10])})")
+            raise ViewError(
+                f"{opts.work}: episode '{opts.episode}' is not ingested (known: {', '.join(eps[:10])})"
+            )
         return load_work_episode(work, episode, cfg)
     from annotator.view.shards import load_shard_episode
 
@@ -109,18 +117,26 @@ def spawn_viewer(memory_limit: str, port: int = VIEWER_PORT, wait_s: float = 10.
     exe = Path(sys.executable).with_name("rerun")
     found = str(exe) if exe.is_file() else shutil.which("rerun")
     if found is None:
-        raise ViewError("annotate view: the 'rerun' viewer executable is not installed (pip install rerun-sdk); "
-                        "or use --save FILE.rrd")
-    subprocess.Popen([found, "--port", str(port), "--bind", "127.0.0.1", "--memory-limit", memory_limit],
-                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                     start_new_session=True)
+        raise ViewError(
+            "annotate view: the 'rerun' viewer executable is not installed (pip install rerun-sdk); "
+            "or use --save FILE.rrd"
+        )
+    subprocess.Popen(
+        [found, "--port", str(port), "--bind", "127.0.0.1", "--memory-limit", memory_limit],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         if _listening(port):
             return url
         time.sleep(0.1)
-    raise ViewError(f"annotate view: the Rerun viewer did not start listening on 127.0.0.1:{port} within "
-                    f"{wait_s:.0f} s; use --save FILE.rrd")
+    raise ViewError(
+        f"annotate view: the Rerun viewer did not start listening on 127.0.0.1:{port} within "
+        f"{wait_s:.0f} s; use --save FILE.rrd"
+    )
 
 
 def open_recording(ep: EpisodeView, opts: ViewOptions, save_to: Path | None = None) -> rr.RecordingStream:
@@ -138,12 +154,18 @@ def open_recording(ep: EpisodeView, opts: ViewOptions, save_to: Path | None = No
         try:
             rec.connect_grpc(opts.connect, default_blueprint=bp)
         except Exception as err:  # rerun raises plain exceptions for a malformed URL
-            raise ViewError(f"annotate view: --connect '{opts.connect}': {err}; give the viewer's URL, e.g. "
-                            "rerun+http://127.0.0.1:9876/proxy") from err
+            raise ViewError(
+                f"annotate view: --connect '{opts.connect}': {err}; give the viewer's URL, e.g. "
+                "rerun+http://127.0.0.1:9876/proxy"
+            ) from err
     else:
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise ViewError("annotate view: no display to spawn a viewer on; use --save FILE.rrd (open it with "
-                            "'rerun FILE.rrd' elsewhere) or --connect URL")
+        if sys.platform.startswith("linux") and not (
+            os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        ):
+            raise ViewError(
+                "annotate view: no display to spawn a viewer on; use --save FILE.rrd (open it with "
+                "'rerun FILE.rrd' elsewhere) or --connect URL"
+            )
         rec.connect_grpc(spawn_viewer(opts.memory_limit), default_blueprint=bp)
     return rec
 

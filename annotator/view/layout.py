@@ -43,19 +43,27 @@ def blueprint(ep: EpisodeView) -> rrb.Blueprint:
         cam_views.append(rrb.Spatial2DView(origin=origin, contents=["$origin/**", "- $origin/depth"], name=c))
     if graph_cam and ep.camera(graph_cam) is not None and ep.camera(graph_cam).depth_frames is not None:  # type: ignore[union-attr]
         origin = f"world/cameras/{graph_cam}/image"
-        cam_views.append(rrb.Spatial2DView(origin=origin, contents=["$origin", "$origin/depth"],
-                                           name=f"{graph_cam} depth"))
+        cam_views.append(
+            rrb.Spatial2DView(origin=origin, contents=["$origin", "$origin/depth"], name=f"{graph_cam} depth")
+        )
     eye = scene_eye(ep)
     scene = rrb.Spatial3DView(
-        origin="world", contents=["$origin/**", "- $origin/*/collision_geometries/**"],
+        origin="world",
+        contents=["$origin/**", "- $origin/*/collision_geometries/**"],
         name=f"3D ({ep.base_frame}): robot, Pose-Object Graph, cameras, CoT future",
-        eye_controls=rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=[0, 0, 1]) if eye else None,
+        eye_controls=rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=[0, 0, 1])
+        if eye
+        else None,
     )
-    joints = rrb.Tabs(*[rrb.TimeSeriesView(origin=f"timeseries/joints/{j}", name=j) for j in ep.joint_names],
-                      name="joints: state / command / imagined")
+    joints = rrb.Tabs(
+        *[rrb.TimeSeriesView(origin=f"timeseries/joints/{j}", name=j) for j in ep.joint_names],
+        name="joints: state / command / imagined",
+    )
     align = rrb.TimeSeriesView(origin="timeseries/align", name="alignment |Δt| (ms), flagged frames")
-    docs = rrb.Tabs(rrb.TextDocumentView(origin="text/cot", name="CoT"),
-                    rrb.TextDocumentView(origin="text/alignment_report", name="alignment report"))
+    docs = rrb.Tabs(
+        rrb.TextDocumentView(origin="text/cot", name="CoT"),
+        rrb.TextDocumentView(origin="text/alignment_report", name="alignment report"),
+    )
     left = rrb.Vertical(scene, rrb.Grid(*cam_views), row_shares=[3, 2]) if cam_views else rrb.Vertical(scene)
     right = rrb.Vertical(joints, align, docs, row_shares=[2, 1, 2])
     return rrb.Blueprint(

@@ -62,7 +62,9 @@ def time_columns(ep: EpisodeView, frames: np.ndarray) -> list[rr.TimeColumn]:
 def clock_column(stamp_ns: np.ndarray) -> rr.TimeColumn:
     import rerun as rr
 
-    return rr.TimeColumn(CLOCK_TIMELINE, timestamp=np.asarray(stamp_ns, dtype=np.int64).astype("datetime64[ns]"))
+    return rr.TimeColumn(
+        CLOCK_TIMELINE, timestamp=np.asarray(stamp_ns, dtype=np.int64).astype("datetime64[ns]")
+    )
 
 
 def set_frame_time(rec: rr.RecordingStream, ep: EpisodeView, frame: int) -> None:
@@ -111,8 +113,9 @@ def log_robot(rec: rr.RecordingStream, ep: EpisodeView) -> list[str]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             cols = joint.compute_transform_columns(values[ok].tolist(), clamp=False)
-        rr.send_columns(f"world/robot/joints/{joint.name}", indexes=time_columns(ep, ok), columns=cols,
-                        recording=rec)
+        rr.send_columns(
+            f"world/robot/joints/{joint.name}", indexes=time_columns(ep, ok), columns=cols, recording=rec
+        )
         driven.append(joint.name)
     return driven
 
@@ -126,16 +129,29 @@ def log_camera(rec: rr.RecordingStream, ep: EpisodeView, cam: CameraView) -> Non
         ok = np.nonzero(np.all(np.isfinite(cam.T_base_cam.reshape(-1, 16)), axis=1))[0]
         if ok.size:
             T = cam.T_base_cam[ok]
-            rr.send_columns(root, indexes=time_columns(ep, ok),
-                            columns=rr.Transform3D.columns(translation=T[:, :3, 3], mat3x3=T[:, :3, :3]),
-                            recording=rec)
-    rec.log(f"{root}/image", rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width, cam.height],
-                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.12),
-            static=True)
+            rr.send_columns(
+                root,
+                indexes=time_columns(ep, ok),
+                columns=rr.Transform3D.columns(translation=T[:, :3, 3], mat3x3=T[:, :3, :3]),
+                recording=rec,
+            )
+    rec.log(
+        f"{root}/image",
+        rr.Pinhole(
+            image_from_camera=cam.K,
+            resolution=[cam.width, cam.height],
+            camera_xyz=rr.ViewCoordinates.RDF,
+            image_plane_distance=0.12,
+        ),
+        static=True,
+    )
     if cam.images:
-        rr.send_columns(f"{root}/image/rgb", indexes=time_columns(ep, cam.image_frames),
-                        columns=rr.EncodedImage.columns(blob=list(cam.images), media_type=list(cam.media_types)),
-                        recording=rec)
+        rr.send_columns(
+            f"{root}/image/rgb",
+            indexes=time_columns(ep, cam.image_frames),
+            columns=rr.EncodedImage.columns(blob=list(cam.images), media_type=list(cam.media_types)),
+            recording=rec,
+        )
     if cam.depth_frames is not None and cam.depth:
         for frame, depth in zip(cam.depth_frames, cam.depth, strict=True):
             set_frame_time(rec, ep, int(frame))
@@ -170,10 +186,18 @@ def log_detections(rec: rr.RecordingStream, ep: EpisodeView, camera: str) -> Non
             colors.append(OBJECT_COLOR if det.get("valid", True) else INVALID_COLOR)
             n += 1
         lengths.append(n)
-    cols = rr.Boxes2D.columns(centers=np.asarray(centers).reshape(-1, 2), half_sizes=np.asarray(halves).reshape(-1, 2),
-                              labels=labels, colors=np.asarray(colors, dtype=np.uint8).reshape(-1, 3))
-    rr.send_columns(f"world/cameras/{camera}/image/detections", indexes=time_columns(ep, g.frames),
-                    columns=cols.partition(lengths), recording=rec)
+    cols = rr.Boxes2D.columns(
+        centers=np.asarray(centers).reshape(-1, 2),
+        half_sizes=np.asarray(halves).reshape(-1, 2),
+        labels=labels,
+        colors=np.asarray(colors, dtype=np.uint8).reshape(-1, 3),
+    )
+    rr.send_columns(
+        f"world/cameras/{camera}/image/detections",
+        indexes=time_columns(ep, g.frames),
+        columns=cols.partition(lengths),
+        recording=rec,
+    )
 
 
 def split_nodes(graph: GraphFrame) -> dict[str, np.ndarray]:
@@ -188,7 +212,9 @@ def split_nodes(graph: GraphFrame) -> dict[str, np.ndarray]:
     }
 
 
-def _points_columns(parts: list[tuple[np.ndarray, list[str], np.ndarray, np.ndarray]]) -> tuple[Any, list[int]]:
+def _points_columns(
+    parts: list[tuple[np.ndarray, list[str], np.ndarray, np.ndarray]],
+) -> tuple[Any, list[int]]:
     import rerun as rr
 
     pos = [p for p, *_ in parts]
@@ -222,8 +248,12 @@ def log_graph(rec: rr.RecordingStream, ep: EpisodeView) -> None:
                 labels = [graph.labels[i] for i in idx]
                 base = ROBOT_COLOR if name == "robot_nodes" else OBJECT_COLOR
                 colors = np.array([base if graph.valid[i] else INVALID_COLOR for i in idx]).reshape(-1, 3)
-                radii = np.array([0.02 if graph.types[i] == "end_effector" else 0.012 if name == "robot_nodes"
-                                  else 0.02 for i in idx])
+                radii = np.array(
+                    [
+                        0.02 if graph.types[i] == "end_effector" else 0.012 if name == "robot_nodes" else 0.02
+                        for i in idx
+                    ]
+                )
             parts.append((graph.positions[idx], labels, colors, radii))
         cols, lengths = _points_columns(parts)
         rr.send_columns(f"world/graph/{name}", indexes=times, columns=cols.partition(lengths), recording=rec)
@@ -243,9 +273,11 @@ def log_graph(rec: rr.RecordingStream, ep: EpisodeView) -> None:
                 strips.append(seg)
                 n += 1
             lengths.append(n)
-        cols = rr.LineStrips3D.columns(strips=np.asarray(strips, dtype=np.float32).reshape(-1, 2, 3),
-                                       colors=np.tile(color, (len(strips), 1)).astype(np.uint8),
-                                       radii=np.full(len(strips), 0.004, dtype=np.float32))
+        cols = rr.LineStrips3D.columns(
+            strips=np.asarray(strips, dtype=np.float32).reshape(-1, 2, 3),
+            colors=np.tile(color, (len(strips), 1)).astype(np.uint8),
+            radii=np.full(len(strips), 0.004, dtype=np.float32),
+        )
         rr.send_columns(f"world/graph/{name}", indexes=times, columns=cols.partition(lengths), recording=rec)
 
 
@@ -296,7 +328,9 @@ def future_state_vector(record: dict[str, Any], joints: Sequence[str]) -> np.nda
         return None
     names = fs.get("joint_names") or list(joints)
     by_name = {n: v for n, v in zip(names, fs["joints"], strict=False)}
-    return np.array([float(by_name[j]) if isinstance(by_name.get(j), int | float) else np.nan for j in joints])
+    return np.array(
+        [float(by_name[j]) if isinstance(by_name.get(j), int | float) else np.nan for j in joints]
+    )
 
 
 def future_end_effectors(record: dict[str, Any]) -> list[tuple[str, np.ndarray]]:
@@ -324,9 +358,15 @@ def _actual_at(graph: GraphFrame | None, types: tuple[str, ...], label: str) -> 
 PointPart = tuple[np.ndarray, list[str], np.ndarray, np.ndarray]
 
 
-def _part(points: list[np.ndarray], labels: list[str], color: tuple[int, int, int], radius: float) -> PointPart:
-    return (np.asarray(points, dtype=np.float64).reshape(-1, 3), labels, np.tile(color, (len(points), 1)),
-            np.full(len(points), radius))
+def _part(
+    points: list[np.ndarray], labels: list[str], color: tuple[int, int, int], radius: float
+) -> PointPart:
+    return (
+        np.asarray(points, dtype=np.float64).reshape(-1, 3),
+        labels,
+        np.tile(color, (len(points), 1)),
+        np.full(len(points), radius),
+    )
 
 
 def log_future(rec: rr.RecordingStream, ep: EpisodeView) -> None:
@@ -340,8 +380,10 @@ def log_future(rec: rr.RecordingStream, ep: EpisodeView) -> None:
         return
     graph_at = {int(ep.frame_index[p]): gr for p, gr in zip(g.frames, g.graphs, strict=True)} if g else {}
     dt = ep.delta_t
-    parts: dict[str, list[PointPart]] = {k: [] for k in ("objects_imagined", "objects_actual",
-                                                         "end_effectors_imagined", "end_effectors_actual")}
+    parts: dict[str, list[PointPart]] = {
+        k: []
+        for k in ("objects_imagined", "objects_actual", "end_effectors_imagined", "end_effectors_actual")
+    }
     offsets: list[list[np.ndarray]] = []
     boxes: list[tuple[str, list[float]]] = []
     box_lengths: list[int] = []
@@ -375,21 +417,36 @@ def log_future(rec: rr.RecordingStream, ep: EpisodeView) -> None:
     for name, plist in parts.items():
         if any(len(pp[1]) for pp in plist):
             cols, lengths = _points_columns(plist)
-            rr.send_columns(f"world/future/{name}", indexes=times, columns=cols.partition(lengths), recording=rec)
+            rr.send_columns(
+                f"world/future/{name}", indexes=times, columns=cols.partition(lengths), recording=rec
+            )
     if any(offsets):
         strips = [s for segs in offsets for s in segs]
-        cols = rr.LineStrips3D.columns(strips=np.asarray(strips, dtype=np.float32).reshape(-1, 2, 3),
-                                       colors=np.tile(IMAGINED_COLOR, (len(strips), 1)).astype(np.uint8),
-                                       radii=np.full(len(strips), 0.003, dtype=np.float32))
-        rr.send_columns("world/future/offsets", indexes=times, columns=cols.partition([len(s) for s in offsets]),
-                        recording=rec)
+        cols = rr.LineStrips3D.columns(
+            strips=np.asarray(strips, dtype=np.float32).reshape(-1, 2, 3),
+            colors=np.tile(IMAGINED_COLOR, (len(strips), 1)).astype(np.uint8),
+            radii=np.full(len(strips), 0.003, dtype=np.float32),
+        )
+        rr.send_columns(
+            "world/future/offsets",
+            indexes=times,
+            columns=cols.partition([len(s) for s in offsets]),
+            recording=rec,
+        )
     if boxes:
         xyxy = np.asarray([b for _, b in boxes], dtype=np.float64)
-        cols = rr.Boxes2D.columns(centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2, half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
-                                  labels=[f"{label} at t'" for label, _ in boxes],
-                                  colors=np.tile(IMAGINED_COLOR, (len(boxes), 1)).astype(np.uint8))
-        rr.send_columns(f"world/cameras/{ep.graph_camera}/image/future_boxes", indexes=times,
-                        columns=cols.partition(box_lengths), recording=rec)
+        cols = rr.Boxes2D.columns(
+            centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
+            half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
+            labels=[f"{label} at t'" for label, _ in boxes],
+            colors=np.tile(IMAGINED_COLOR, (len(boxes), 1)).astype(np.uint8),
+        )
+        rr.send_columns(
+            f"world/cameras/{ep.graph_camera}/image/future_boxes",
+            indexes=times,
+            columns=cols.partition(box_lengths),
+            recording=rec,
+        )
 
 
 # ------------------------------------------------------------------------------ time series
@@ -412,7 +469,9 @@ def log_joint_series(rec: rr.RecordingStream, ep: EpisodeView) -> None:
             if not ok.any():
                 continue
             color = STATE_COLOR if s.name == "state" else COMMAND_COLOR
-            rec.log(f"{root}/{s.name}", rr.SeriesLines(colors=[color], names=[f"{s.name} (150 Hz)"]), static=True)
+            rec.log(
+                f"{root}/{s.name}", rr.SeriesLines(colors=[color], names=[f"{s.name} (150 Hz)"]), static=True
+            )
             _series(rec, f"{root}/{s.name}", [clock_column(s.stamp_ns[ok])], s.position[ok, j])
         for name, arr in (("frame_state", ep.state), ("frame_command", ep.command)):
             if arr is None:
@@ -420,9 +479,16 @@ def log_joint_series(rec: rr.RecordingStream, ep: EpisodeView) -> None:
             ok = np.nonzero(np.isfinite(arr[:, j]))[0]
             if ok.size == 0:
                 continue
-            rec.log(f"{root}/{name}", rr.SeriesPoints(colors=[STATE_COLOR if name == "frame_state" else COMMAND_COLOR],
-                                                      names=[name.replace("_", " ") + " (frame)"],
-                                                      markers=["circle"], marker_sizes=[1.5]), static=True)
+            rec.log(
+                f"{root}/{name}",
+                rr.SeriesPoints(
+                    colors=[STATE_COLOR if name == "frame_state" else COMMAND_COLOR],
+                    names=[name.replace("_", " ") + " (frame)"],
+                    markers=["circle"],
+                    marker_sizes=[1.5],
+                ),
+                static=True,
+            )
             _series(rec, f"{root}/{name}", time_columns(ep, ok), arr[ok, j])
     log_imagined_state(rec, ep)
 
@@ -454,8 +520,16 @@ def log_imagined_state(rec: rr.RecordingStream, ep: EpisodeView) -> None:
         if not ok.any():
             continue
         path = f"timeseries/joints/{joint}/imagined"
-        rec.log(path, rr.SeriesPoints(colors=[IMAGINED_COLOR], names=["CoT imagined (t+Δt)"], markers=["diamond"],
-                                      marker_sizes=[2.0]), static=True)
+        rec.log(
+            path,
+            rr.SeriesPoints(
+                colors=[IMAGINED_COLOR],
+                names=["CoT imagined (t+Δt)"],
+                markers=["diamond"],
+                marker_sizes=[2.0],
+            ),
+            static=True,
+        )
         _series(rec, path, time_columns(ep, frames[ok]), q[ok, j])
 
 
@@ -472,15 +546,27 @@ def log_alignment_series(rec: rr.RecordingStream, ep: EpisodeView) -> None:
             _series(rec, f"{root}/abs_dt_ms", time_columns(ep, ok), absdt[ok])
         bad = np.nonzero(~a.valid)[0]
         if bad.size:
-            rec.log(f"{root}/flagged", rr.SeriesPoints(colors=[INVALID_COLOR], markers=["cross"], marker_sizes=[4.0],
-                                                       names=[f"{a.stream} flagged"]), static=True)
+            rec.log(
+                f"{root}/flagged",
+                rr.SeriesPoints(
+                    colors=[INVALID_COLOR],
+                    markers=["cross"],
+                    marker_sizes=[4.0],
+                    names=[f"{a.stream} flagged"],
+                ),
+                static=True,
+            )
             _series(rec, f"{root}/flagged", time_columns(ep, bad), np.nan_to_num(absdt[bad], nan=0.0))
     if ep.frame_valid is not None:
         bad = np.nonzero(~ep.frame_valid)[0]
         if bad.size:
-            rec.log("timeseries/align/frame_invalid", rr.SeriesPoints(colors=[INVALID_COLOR], markers=["asterisk"],
-                                                                      marker_sizes=[5.0], names=["frame invalid"]),
-                    static=True)
+            rec.log(
+                "timeseries/align/frame_invalid",
+                rr.SeriesPoints(
+                    colors=[INVALID_COLOR], markers=["asterisk"], marker_sizes=[5.0], names=["frame invalid"]
+                ),
+                static=True,
+            )
             _series(rec, "timeseries/align/frame_invalid", time_columns(ep, bad), np.zeros(bad.size))
 
 
@@ -492,7 +578,9 @@ def cot_markdown(text: str, record: dict[str, Any]) -> str:
     body = "\n\n".join(line for line in text.splitlines() if line.strip()) + "\n" if text else ""
     if record:
         # one top-level key per line (json's C encoder: an indented dump is 10x slower in pure Python)
-        lines = ",\n".join(f"  {json.dumps(k)}: {json.dumps(record[k], sort_keys=True)}" for k in sorted(record))
+        lines = ",\n".join(
+            f"  {json.dumps(k)}: {json.dumps(record[k], sort_keys=True)}" for k in sorted(record)
+        )
         body += "\n### record\n\n```json\n{\n" + lines + "\n}\n```\n"
     return body
 
@@ -503,18 +591,28 @@ def log_text(rec: rr.RecordingStream, ep: EpisodeView) -> None:
 
     if ep.cot is not None and ep.cot.texts:
         docs = [cot_markdown(t, r) for t, r in zip(ep.cot.texts, ep.cot.records, strict=True)]
-        rr.send_columns("text/cot", indexes=time_columns(ep, ep.cot.frames),
-                        columns=rr.TextDocument.columns(text=docs, media_type=["text/markdown"] * len(docs)),
-                        recording=rec)
-    lines = [f"# {ep.episode}", "", f"source: `{ep.source}`", f"stages: {', '.join(ep.stages) or 'none'}",
-             f"frames: {ep.num_frames}"]
+        rr.send_columns(
+            "text/cot",
+            indexes=time_columns(ep, ep.cot.frames),
+            columns=rr.TextDocument.columns(text=docs, media_type=["text/markdown"] * len(docs)),
+            recording=rec,
+        )
+    lines = [
+        f"# {ep.episode}",
+        "",
+        f"source: `{ep.source}`",
+        f"stages: {', '.join(ep.stages) or 'none'}",
+        f"frames: {ep.num_frames}",
+    ]
     if ep.align_report:
         try:
             report = json.dumps(json.loads(ep.align_report), indent=2, sort_keys=True)
         except json.JSONDecodeError:
             report = ep.align_report
         lines += ["", "## Alignment report", "", "```json", report, "```"]
-    rec.log("text/alignment_report", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True)
+    rec.log(
+        "text/alignment_report", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True
+    )
 
 
 def log_truth(rec: rr.RecordingStream, ep: EpisodeView) -> None:
@@ -525,11 +623,25 @@ def log_truth(rec: rr.RecordingStream, ep: EpisodeView) -> None:
     if tr is None or tr.frames.size == 0:
         return
     n, m = tr.positions.shape[:2]
-    rec.log("world/truth/objects", rr.Boxes3D.from_fields(half_sizes=tr.sizes / 2, labels=list(tr.labels),
-                                                          colors=[TRUTH_COLOR] * m, fill_mode="majorwireframe"), static=True)
-    cols = rr.Boxes3D.columns(centers=tr.positions.reshape(-1, 3), quaternions=tr.orientations_xyzw.reshape(-1, 4))
-    rr.send_columns("world/truth/objects", indexes=time_columns(ep, tr.frames), columns=cols.partition([m] * n),
-                    recording=rec)
+    rec.log(
+        "world/truth/objects",
+        rr.Boxes3D.from_fields(
+            half_sizes=tr.sizes / 2,
+            labels=list(tr.labels),
+            colors=[TRUTH_COLOR] * m,
+            fill_mode="majorwireframe",
+        ),
+        static=True,
+    )
+    cols = rr.Boxes3D.columns(
+        centers=tr.positions.reshape(-1, 3), quaternions=tr.orientations_xyzw.reshape(-1, 4)
+    )
+    rr.send_columns(
+        "world/truth/objects",
+        indexes=time_columns(ep, tr.frames),
+        columns=cols.partition([m] * n),
+        recording=rec,
+    )
 
 
 def record_episode(rec: rr.RecordingStream, ep: EpisodeView) -> None:

@@ -31,18 +31,24 @@ from annotator.workdir import read_json
 def _episode_entry(shards: Path, episode: str | None) -> dict[str, Any]:
     path = shards / "meta" / "episodes.jsonl"
     if not path.is_file():
-        raise WorkdirError(f"{shards}: not a shard folder (no meta/episodes.jsonl); give the --out of 'annotate shard'")
+        raise WorkdirError(
+            f"{shards}: not a shard folder (no meta/episodes.jsonl); give the --out of 'annotate shard'"
+        )
     import json
 
     rows = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
     if episode is None:
         if len(rows) != 1:
-            raise WorkdirError(f"{path}: {len(rows)} episodes; pick one with --episode INDEX (0..{len(rows) - 1})")
+            raise WorkdirError(
+                f"{path}: {len(rows)} episodes; pick one with --episode INDEX (0..{len(rows) - 1})"
+            )
         return rows[0]
     for r in rows:
         if str(r.get("episode_index")) == episode or r.get("episode") == episode:
             return r
-    raise WorkdirError(f"{path}: no episode '{episode}' (give an episode_index 0..{len(rows) - 1} or an episode id)")
+    raise WorkdirError(
+        f"{path}: no episode '{episode}' (give an episode_index 0..{len(rows) - 1} or an episode id)"
+    )
 
 
 def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
@@ -94,34 +100,73 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
                 depth.append(arr)
                 frames.append(i)
             depth_frames = np.asarray(frames, dtype=np.int64)
-        cameras.append(CameraView(name=name, K=np.asarray(cam["K"], dtype=np.float64).reshape(3, 3),
-                                  width=int(cam["width"]), height=int(cam["height"]), image_frames=have,
-                                  images=tuple(imgs[i] for i in have), media_types=(media,) * len(have),
-                                  T_base_cam=T, depth_frames=depth_frames, depth=tuple(depth), depth_meter=meter))
+        cameras.append(
+            CameraView(
+                name=name,
+                K=np.asarray(cam["K"], dtype=np.float64).reshape(3, 3),
+                width=int(cam["width"]),
+                height=int(cam["height"]),
+                image_frames=have,
+                images=tuple(imgs[i] for i in have),
+                media_types=(media,) * len(have),
+                T_base_cam=T,
+                depth_frames=depth_frames,
+                depth=tuple(depth),
+                depth_meter=meter,
+            )
+        )
 
     def col(name: str) -> list[Any]:
         return t.column(name).to_pylist() if name in t.schema.names else [None] * n
 
     graphs = []
-    for pos, types, labels, valid, edges, dets in zip(col("graph.node_positions"), col("graph.node_types"),
-                                                      col("graph.node_labels"), col("graph.node_valid"),
-                                                      col("graph.edge_index"), col("detections"), strict=True):
+    for pos, types, labels, valid, edges, dets in zip(
+        col("graph.node_positions"),
+        col("graph.node_types"),
+        col("graph.node_labels"),
+        col("graph.node_valid"),
+        col("graph.edge_index"),
+        col("detections"),
+        strict=True,
+    ):
         pts = np.asarray(pos or np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
         k = pts.shape[0]
-        graphs.append(GraphFrame(positions=pts, types=tuple(types or ("object",) * k), labels=tuple(labels or ("",) * k),
-                                 valid=np.asarray(valid if valid is not None else [True] * k, dtype=bool),
-                                 reasons=("",) * k, edges=np.asarray(edges or np.zeros((0, 2)), np.int32).reshape(-1, 2),
-                                 detections=tuple(dets or ())))
+        graphs.append(
+            GraphFrame(
+                positions=pts,
+                types=tuple(types or ("object",) * k),
+                labels=tuple(labels or ("",) * k),
+                valid=np.asarray(valid if valid is not None else [True] * k, dtype=bool),
+                reasons=("",) * k,
+                edges=np.asarray(edges or np.zeros((0, 2)), np.int32).reshape(-1, 2),
+                detections=tuple(dets or ()),
+            )
+        )
     texts, jsons = col("cot.text"), col("cot.json")
-    cot = CotView(frames=np.arange(n, dtype=np.int64), texts=tuple(x or "" for x in texts),
-                  records=tuple(parse_record(j) for j in jsons)) if any(jsons) else None
+    cot = (
+        CotView(
+            frames=np.arange(n, dtype=np.int64),
+            texts=tuple(x or "" for x in texts),
+            records=tuple(parse_record(j) for j in jsons),
+        )
+        if any(jsons)
+        else None
+    )
     urdf = Path(str(config.get("robot", {}).get("urdf", "")))
     return EpisodeView(
-        episode=str(entry.get("episode", entry["episode_index"])), source=str(shards),
-        base_frame=str(robot.get("base_frame", "base_link")), joint_names=joints, frame_index=frame_index,
-        stamp_ns=stamp_ns, state=state, cameras=tuple(cameras),
-        graph=GraphView(frames=np.arange(n, dtype=np.int64), graphs=tuple(graphs)), cot=cot,
+        episode=str(entry.get("episode", entry["episode_index"])),
+        source=str(shards),
+        base_frame=str(robot.get("base_frame", "base_link")),
+        joint_names=joints,
+        frame_index=frame_index,
+        stamp_ns=stamp_ns,
+        state=state,
+        cameras=tuple(cameras),
+        graph=GraphView(frames=np.arange(n, dtype=np.int64), graphs=tuple(graphs)),
+        cot=cot,
         delta_t=int(config.get("cot", {}).get("delta_t", 30)),
-        urdf=urdf if urdf.is_file() else None, end_effectors=tuple(robot.get("end_effectors") or ()),
-        graph_camera=graph_camera, stages=("shards",),
+        urdf=urdf if urdf.is_file() else None,
+        end_effectors=tuple(robot.get("end_effectors") or ()),
+        graph_camera=graph_camera,
+        stages=("shards",),
     )

@@ -58,7 +58,9 @@ def _col(table: pa.Table, name: str) -> list[Any]:
 def _images(path: Path, rows: np.ndarray) -> tuple[tuple[bytes, ...], tuple[str, ...]]:
     t = _read(path, ["data", "encoding"]).take(pa.array(rows, type=pa.int64()))
     data = tuple(t.column("data").to_pylist())
-    media = tuple(MEDIA_TYPES.get(str(e).split()[0].lower(), "image/jpeg") for e in t.column("encoding").to_pylist())
+    media = tuple(
+        MEDIA_TYPES.get(str(e).split()[0].lower(), "image/jpeg") for e in t.column("encoding").to_pylist()
+    )
     return data, media
 
 
@@ -66,8 +68,9 @@ def _depths(path: Path, rows: np.ndarray) -> tuple[tuple[np.ndarray, ...], float
     t = _read(path, ["data", "encoding", "width", "height", "step"]).take(pa.array(rows, type=pa.int64()))
     out: list[np.ndarray] = []
     meter = 1000.0
-    for d, enc, w, h, s in zip(*(t.column(c).to_pylist() for c in ("data", "encoding", "width", "height", "step")),
-                               strict=True):
+    for d, enc, w, h, s in zip(
+        *(t.column(c).to_pylist() for c in ("data", "encoding", "width", "height", "step")), strict=True
+    ):
         try:
             arr, meter = decode_depth(enc, w, h, s, d)
         except ValueError as err:
@@ -119,14 +122,16 @@ def _camera_k(info: dict[str, Any], cam: str, cfg: PipelineConfig) -> tuple[np.n
     raise WorkdirError(f"camera_info.json: camera '{cam}' has no intrinsics; set [cameras.{cam}] intrinsics")
 
 
-def fk_camera_poses(urdf: Path, joints: tuple[str, ...], state: np.ndarray, base: str,
-                    frames: dict[str, str]) -> dict[str, np.ndarray]:
+def fk_camera_poses(
+    urdf: Path, joints: tuple[str, ...], state: np.ndarray, base: str, frames: dict[str, str]
+) -> dict[str, np.ndarray]:
     """T_base_<frame> per row of ``state`` for camera frames that are URDF links (yourdfpy FK)."""
     import yourdfpy
 
     try:
-        model = yourdfpy.URDF.load(str(urdf), load_meshes=False, build_collision_scene_graph=False,
-                                   load_collision_meshes=False)
+        model = yourdfpy.URDF.load(
+            str(urdf), load_meshes=False, build_collision_scene_graph=False, load_collision_meshes=False
+        )
     except Exception:  # an unusable URDF: poses stay unknown, the graph stage reports it
         return {}
     links = set(model.link_map)
@@ -144,7 +149,9 @@ def fk_camera_poses(urdf: Path, joints: tuple[str, ...], state: np.ndarray, base
     return out
 
 
-def _static_camera_poses(tf_static: list[dict[str, Any]], base: str, frames: dict[str, str]) -> dict[str, np.ndarray]:
+def _static_camera_poses(
+    tf_static: list[dict[str, Any]], base: str, frames: dict[str, str]
+) -> dict[str, np.ndarray]:
     """T_base_cam for cameras whose frame hangs off the base frame through /tf_static alone."""
     from scipy.spatial.transform import Rotation
 
@@ -185,8 +192,11 @@ def _truth_objects(ingest: Path, rows: np.ndarray | None) -> TruthObjects | None
     if not keep:
         return None
     return TruthObjects(
-        frames=have[keep], labels=tuple(str(o.get("label", "")) for o in objects),
-        sizes=np.asarray([o.get("size") or [0.05, 0.05, 0.05] for o in objects], dtype=np.float64).reshape(m, 3),
+        frames=have[keep],
+        labels=tuple(str(o.get("label", "")) for o in objects),
+        sizes=np.asarray([o.get("size") or [0.05, 0.05, 0.05] for o in objects], dtype=np.float64).reshape(
+            m, 3
+        ),
         positions=np.asarray([pos[i] for i in keep], dtype=np.float64).reshape(-1, m, 3),
         orientations_xyzw=np.asarray([quat[i] for i in keep], dtype=np.float64).reshape(-1, m, 4),
     )
@@ -231,10 +241,16 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
                 continue
             s = col[: -len(".dt_ns")]
             dt = np.array([np.nan if v is None else float(v) for v in _col(ft, col)])
-            valid = np.array([bool(v) for v in _col(ft, f"{s}.valid")]) if f"{s}.valid" in names else np.isfinite(dt)
+            valid = (
+                np.array([bool(v) for v in _col(ft, f"{s}.valid")])
+                if f"{s}.valid" in names
+                else np.isfinite(dt)
+            )
             alignment.append(AlignSeries(stream=s, dt_ns=dt, valid=valid))
             if f"{s}.row" in names:
-                rows[s] = np.array([-1 if v is None else int(v) for v in _col(ft, f"{s}.row")], dtype=np.int64)
+                rows[s] = np.array(
+                    [-1 if v is None else int(v) for v in _col(ft, f"{s}.row")], dtype=np.int64
+                )
         if (adir / "report.json").is_file():
             align_report = (adir / "report.json").read_text(encoding="utf-8")
         if n and f"{ref}.rgb" not in rows:
@@ -260,8 +276,20 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         stages.append("graph")
         gt = _read(work.stage_dir(episode, "graph") / "graph.parquet")
         gframes, graphs = [], []
-        cols = {c: _col(gt, c) for c in ("frame_index", "node_positions", "node_types", "node_labels", "node_valid",
-                                         "node_reason", "edge_index", "detections", "camera_poses")}
+        cols = {
+            c: _col(gt, c)
+            for c in (
+                "frame_index",
+                "node_positions",
+                "node_types",
+                "node_labels",
+                "node_valid",
+                "node_reason",
+                "edge_index",
+                "detections",
+                "camera_poses",
+            )
+        }
         for r in range(gt.num_rows):
             fi = cols["frame_index"][r]
             if fi is None or int(fi) not in pos_of:
@@ -270,22 +298,27 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
             pts = np.asarray(cols["node_positions"][r] or np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
             nn = pts.shape[0]
             edges = np.asarray(cols["edge_index"][r] or np.zeros((0, 2)), dtype=np.int32).reshape(-1, 2)
-            graphs.append(GraphFrame(
-                positions=pts,
-                types=tuple(cols["node_types"][r] or ("object",) * nn),
-                labels=tuple(cols["node_labels"][r] or ("",) * nn),
-                valid=np.asarray(cols["node_valid"][r] if cols["node_valid"][r] is not None else [True] * nn,
-                                 dtype=bool),
-                reasons=tuple(x or "" for x in (cols["node_reason"][r] or ("",) * nn)),
-                edges=edges,
-                detections=tuple(cols["detections"][r] or ()),
-            ))
+            graphs.append(
+                GraphFrame(
+                    positions=pts,
+                    types=tuple(cols["node_types"][r] or ("object",) * nn),
+                    labels=tuple(cols["node_labels"][r] or ("",) * nn),
+                    valid=np.asarray(
+                        cols["node_valid"][r] if cols["node_valid"][r] is not None else [True] * nn,
+                        dtype=bool,
+                    ),
+                    reasons=tuple(x or "" for x in (cols["node_reason"][r] or ("",) * nn)),
+                    edges=edges,
+                    detections=tuple(cols["detections"][r] or ()),
+                )
+            )
             gframes.append(p)
             for cp in cols["camera_poses"][r] or ():
                 cam = cp.get("camera")
                 if cam in cfg.cameras and cp.get("T_base_cam") is not None:
                     poses.setdefault(cam, np.full((frame_index.shape[0], 4, 4), np.nan))[p] = pose_matrix(
-                        cp["T_base_cam"])
+                        cp["T_base_cam"]
+                    )
         graph = GraphView(frames=np.asarray(gframes, dtype=np.int64), graphs=tuple(graphs))
     frames_of = {cam: c.frame for cam, c in cfg.cameras.items()}
     missing = {cam: f for cam, f in frames_of.items() if cam not in poses}
@@ -317,15 +350,31 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
             depth_frames = dhave
             if meter == 1000.0 and ccfg.depth_scale > 0:
                 meter = 1.0 / ccfg.depth_scale
-        cameras.append(CameraView(name=cam, K=K, width=w, height=h, image_frames=have, images=images,
-                                  media_types=media, T_base_cam=poses.get(cam), depth_frames=depth_frames,
-                                  depth=depth, depth_meter=meter))
+        cameras.append(
+            CameraView(
+                name=cam,
+                K=K,
+                width=w,
+                height=h,
+                image_frames=have,
+                images=images,
+                media_types=media,
+                T_base_cam=poses.get(cam),
+                depth_frames=depth_frames,
+                depth=depth,
+                depth_meter=meter,
+            )
+        )
 
     # ---------------------------------------------------------------- 150 Hz streams
-    joint_streams = [s for s in (
-        _joint_series(streams / "joint_state.parquet", "state", joints, clock),
-        _joint_series(streams / "joint_command.parquet", "command", joints, clock),
-    ) if s is not None]
+    joint_streams = [
+        s
+        for s in (
+            _joint_series(streams / "joint_state.parquet", "state", joints, clock),
+            _joint_series(streams / "joint_command.parquet", "command", joints, clock),
+        )
+        if s is not None
+    ]
 
     truth = _truth_objects(ingest, rows.get("truth_object_poses"))
 
@@ -344,9 +393,25 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         cot = CotView(frames=np.asarray(cf, dtype=np.int64), texts=tuple(texts), records=tuple(recs))
 
     return EpisodeView(
-        episode=episode, source=str(work.root), base_frame=cfg.robot.base_frame, joint_names=joints,
-        frame_index=frame_index, stamp_ns=stamp_ns, state=state, command=command, frame_valid=frame_valid,
-        cameras=tuple(cameras), joint_streams=tuple(joint_streams), alignment=tuple(alignment), graph=graph,
-        cot=cot, truth=truth, align_report=align_report, delta_t=cfg.cot.delta_t, urdf=cfg.robot.urdf,
-        end_effectors=cfg.robot.end_effectors, graph_camera=cfg.graph.camera, stages=tuple(stages),
+        episode=episode,
+        source=str(work.root),
+        base_frame=cfg.robot.base_frame,
+        joint_names=joints,
+        frame_index=frame_index,
+        stamp_ns=stamp_ns,
+        state=state,
+        command=command,
+        frame_valid=frame_valid,
+        cameras=tuple(cameras),
+        joint_streams=tuple(joint_streams),
+        alignment=tuple(alignment),
+        graph=graph,
+        cot=cot,
+        truth=truth,
+        align_report=align_report,
+        delta_t=cfg.cot.delta_t,
+        urdf=cfg.robot.urdf,
+        end_effectors=cfg.robot.end_effectors,
+        graph_camera=cfg.graph.camera,
+        stages=tuple(stages),
     )

@@ -23,11 +23,14 @@ OUT = Path(__file__).resolve().parent
 def screenshot(rrd: Path, png: Path, size: str = "1600x1000") -> None:
     rerun = ROOT / ".venv" / "bin" / "rerun"
     # the pointer parked on the empty top bar, so no hover tooltip lands in the picture
-    viewer = (f"xdotool mousemove 1100 12; exec {rerun} {rrd} --bind 127.0.0.1 --window-size {size} "
-              f"--screenshot-to {png}")
+    # (egui only learns the pointer from motion events once its window exists: keep nudging it)
+    nudge = "(for i in $(seq 60); do sleep 2; xdotool mousemove 1100 12 mousemove 1101 12; done) &"
+    viewer = f"{nudge} exec {rerun} {rrd} --bind 127.0.0.1 --window-size {size} --screenshot-to {png}"
     cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {size}x24", "sh", "-c", viewer]
     env = {**os.environ, "XDG_RUNTIME_DIR": tempfile.mkdtemp(prefix="xdg_")}
-    subprocess.run(cmd, check=True, timeout=600, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(
+        cmd, check=True, timeout=600, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
 
 
 def shrink(png: Path, width: int = 1600) -> None:
@@ -36,8 +39,11 @@ def shrink(png: Path, width: int = 1600) -> None:
     img = cv2.imread(str(png))
     if img is not None and img.shape[1] > width:
         h = round(img.shape[0] * width / img.shape[1])
-        cv2.imwrite(str(png), cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA),
-                    [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        cv2.imwrite(
+            str(png),
+            cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA),
+            [cv2.IMWRITE_PNG_COMPRESSION, 9],
+        )
 
 
 def main() -> None:
@@ -66,15 +72,23 @@ def main() -> None:
     mid = int(ep.frame_index[ep.num_frames // 2])
     eye = scene_eye(ep)
     scene = rrb.Spatial3DView(
-        origin="world", contents=["$origin/**", "- $origin/*/collision_geometries/**", "- $origin/truth/**"],
+        origin="world",
+        contents=["$origin/**", "- $origin/*/collision_geometries/**", "- $origin/truth/**"],
         name="3D: robot, Pose-Object Graph (orange robot nodes, green objects), CoT future (magenta)",
-        eye_controls=rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=[0, 0, 1]) if eye else None)
-    head = rrb.Spatial2DView(origin=f"world/cameras/{ep.graph_camera}/image",
-                             contents=["$origin/**", "- $origin/depth"], name=f"{ep.graph_camera}: detections")
+        eye_controls=rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=[0, 0, 1])
+        if eye
+        else None,
+    )
+    head = rrb.Spatial2DView(
+        origin=f"world/cameras/{ep.graph_camera}/image",
+        contents=["$origin/**", "- $origin/depth"],
+        name=f"{ep.graph_camera}: detections",
+    )
     bp = rrb.Blueprint(
         rrb.Horizontal(scene, head, column_shares=[3, 2]),
         rrb.TimePanel(timeline=FRAME_TIMELINE, state="collapsed"),
-        rrb.BlueprintPanel(state="hidden"), rrb.SelectionPanel(state="hidden"),
+        rrb.BlueprintPanel(state="hidden"),
+        rrb.SelectionPanel(state="hidden"),
     )
     import rerun as rr
 
@@ -91,24 +105,42 @@ def main() -> None:
 
     def cam(c: CameraView) -> CameraView:
         sel = c.image_frames >= half
-        return replace(c, image_frames=c.image_frames[sel] - half,
-                       images=tuple(b for b, s in zip(c.images, sel, strict=True) if s),
-                       media_types=tuple(m for m, s in zip(c.media_types, sel, strict=True) if s),
-                       T_base_cam=None if c.T_base_cam is None else c.T_base_cam[keep], depth_frames=None, depth=())
+        return replace(
+            c,
+            image_frames=c.image_frames[sel] - half,
+            images=tuple(b for b, s in zip(c.images, sel, strict=True) if s),
+            media_types=tuple(m for m, s in zip(c.media_types, sel, strict=True) if s),
+            T_base_cam=None if c.T_base_cam is None else c.T_base_cam[keep],
+            depth_frames=None,
+            depth=(),
+        )
 
     g = ep.graph
     c = ep.cot
     ep2 = replace(
-        ep, frame_index=ep.frame_index[keep], stamp_ns=ep.stamp_ns[keep],
-        state=None if ep.state is None else ep.state[keep], command=None, frame_valid=None, alignment=(),
-        joint_streams=(), cameras=tuple(cam(x) for x in ep.cameras), truth=None,
-        graph=None if g is None else GraphView(frames=g.frames[g.frames >= half] - half,
-                                               graphs=tuple(x for f, x in zip(g.frames, g.graphs, strict=True)
-                                                            if f >= half)),
-        cot=None if c is None else CotView(frames=c.frames[c.frames >= half] - half,
-                                           texts=tuple(t for f, t in zip(c.frames, c.texts, strict=True) if f >= half),
-                                           records=tuple(r for f, r in zip(c.frames, c.records, strict=True)
-                                                         if f >= half)),
+        ep,
+        frame_index=ep.frame_index[keep],
+        stamp_ns=ep.stamp_ns[keep],
+        state=None if ep.state is None else ep.state[keep],
+        command=None,
+        frame_valid=None,
+        alignment=(),
+        joint_streams=(),
+        cameras=tuple(cam(x) for x in ep.cameras),
+        truth=None,
+        graph=None
+        if g is None
+        else GraphView(
+            frames=g.frames[g.frames >= half] - half,
+            graphs=tuple(x for f, x in zip(g.frames, g.graphs, strict=True) if f >= half),
+        ),
+        cot=None
+        if c is None
+        else CotView(
+            frames=c.frames[c.frames >= half] - half,
+            texts=tuple(t for f, t in zip(c.frames, c.texts, strict=True) if f >= half),
+            records=tuple(r for f, r in zip(c.frames, c.records, strict=True) if f >= half),
+        ),
     )
     record_episode(rec2, ep2)
     rec2.flush()
