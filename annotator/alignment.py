@@ -149,8 +149,9 @@ def assign_one_to_one(reference: npt.ArrayLike, other: npt.ArrayLike, tolerance_
     |dt| (ties: the smaller partner indices). Returns the partner index per reference stamp (-1: none).
 
     Dynamic programming over the reference stamps; the state is the last partner used, kept as a
-    Pareto frontier (a later partner is only worth keeping with a strictly better score), so each step
-    costs O(candidates x frontier) -- a handful for cameras of similar rates.
+    Pareto frontier (a later partner is only worth keeping with a strictly better score) over the
+    partners still within reach, so each step costs O(candidates^2): a handful for cameras of
+    similar rates.
     """
     import bisect
 
@@ -163,7 +164,12 @@ def assign_one_to_one(reference: npt.ArrayLike, other: npt.ArrayLike, tolerance_
     frontier: list[tuple[int, int, int, Any]] = [(-1, 0, 0, None)]
     for i in np.flatnonzero(hi > lo).tolist():
         r = int(ref[i])
+        # States whose last partner lies before every candidate left are alike from here on: keep the
+        # best of them (the frontier's scores grow with its last partner: the last one below lo).
         lasts = [f[0] for f in frontier]
+        cut = bisect.bisect_left(lasts, int(lo[i])) - 1
+        if cut > 0:
+            frontier, lasts = frontier[cut:], lasts[cut:]
         new = []
         for j in range(int(lo[i]), int(hi[i])):
             k = bisect.bisect_left(lasts, j) - 1  # the best state whose last partner is before j

@@ -222,7 +222,10 @@ def status(work: WorkOpt) -> None:
 def main() -> None:
     """Console entry point: maps errors to one line and an exit code."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)
+        # standalone_mode=False makes click *return* a typer.Exit's code instead of raising it.
+        if isinstance(code, int) and code:
+            sys.exit(code)
     except AnnotatorError as err:
         typer.echo(f"error: {err}", err=True)
         sys.exit(err.exit_code)

@@ -4,24 +4,34 @@ The unit of work and of resume is the episode. ``process_episode`` runs ingest -
 for one log, skipping every stage whose completion marker is current; the executors only decide where
 that function runs:
 
-- ``local``: a process pool (``concurrent.futures``, spawn context) of ``--workers`` processes;
-- ``ray``: Ray tasks on an existing cluster (``--address``) or a local one on 127.0.0.1. Ray retries a
-  task only when its worker dies (an infrastructure failure), ``max_retries`` times; an
-  ``AnnotatorError`` is a result, never retried.
+- ``local``: a process pool (``concurrent.futures``, spawn context) of ``--workers`` processes
+  (``--workers 1``: in the calling process);
+- ``ray``: Ray tasks on an existing cluster (``--address``) or a local one on 127.0.0.1 with
+  ``--workers`` CPUs. At most ``--workers`` episodes are in flight. Ray retries a task only when its
+  worker dies (an infrastructure failure), ``max_retries`` times; an ``AnnotatorError`` (or a bug) in a
+  stage is a result, never retried. An episode whose worker died more often than that is recorded as
+  failed. The work folder must be on storage every node sees (paths are made absolute).
 
-A failed episode is recorded (``W/status/<episode>.<stage>.failed.json`` and ``W/logs/``) and does not
-stop the others; shards are then built from the complete episodes and the run exits non-zero.
+A failed episode is recorded (``W/status/<episode>.<stage>.failed.json`` with the one-line reason,
+``W/logs/<episode>.<stage>.log`` with what the stage printed and, for a bug, the traceback) and does not
+stop the others; shards are then built from the complete episodes (``include_failed=False``: no shards)
+and the run exits non-zero.
+
+One progress bar counts episode-stages (and the shard build) over the whole run; it advances as the
+stage logs appear in the work folder, so it works the same for both executors.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import io
 import multiprocessing as mp
 import os
+import shutil
 import time
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +41,10 @@ from annotator.errors import AnnotatorError, ConfigError
 from annotator.workdir import STAGES, Workdir, read_json
 
 EXECUTORS = ("local", "ray")
+# Seconds between looks at the work folder for the progress bar.
+POLL_S = 0.5
+# Ray: the object store of a local cluster (it holds only configs and small outcomes).
+RAY_OBJECT_STORE_BYTES = 200 * 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -92,6 +106,8 @@ class RunResult:
         if self.shard_summary:
             lines.append("  shards: " + " ".join(f"{k}={v}" for k, v in self.shard_summary.items()
                                                    if isinstance(v, int | float | str)))
+        elif self.outcomes and not self.ok:
+            lines.append("  shards: none written")
         return "\n".join(lines)
 
 
@@ -107,59 +123,174 @@ def _write_log(work: Workdir, episode: str, stage: str, text: str) -> None:
     (work.logs_dir / f"{episode}.{stage}.log").write_text(text, encoding="utf-8")
 
 
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: Path, prefix: str = ".") -> list[Path]:
+    """Remove ``<prefix>*.tmp-<pid>`` / ``.old-<pid>`` entries of ``folder`` whose process is gone.
+
+    A killed stage (or shard build) leaves its temporary folder behind; nothing ever reads it, and it
+    can be as large as the output. Only processes of this machine can be checked: a live pid is kept.
+    """
+    removed: list[Path] = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        name = p.name
+        if not name.startswith(prefix):
+            continue
+        for marker in (".tmp-", ".old-"):
+            head, sep, tail = name.rpartition(marker)
+            if sep and head and tail.isdigit() and not _pid_alive(int(tail)):
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
+                removed.append(p)
+                break
+    return removed
+
+
+@contextlib.contextmanager
+def _captured() -> Iterator[io.StringIO]:
+    """What a stage prints goes to its log, not to the terminal of the run."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        yield buf
+
+
 def process_episode(log: Path, cfg: PipelineConfig, work_root: Path) -> EpisodeOutcome:
     """Ingest, align, graph and cot for one log; the same function for every executor."""
     from annotator.stages.ingest import ingest_logs
     from annotator.stages.runner import EPISODE_STAGES, run_stage
 
     t0 = time.perf_counter()
-    work = Workdir(work_root)
+    work = Workdir(Path(work_root))
+    log = Path(log)
     episode = episode_id(log)
     stages: dict[str, str] = {}
     stage = "ingest"
+    remove_stale_temporaries(work.episode_dir(episode))
+    buf = io.StringIO()
     try:
-        already = work.done_record(episode, "ingest") is not None
-        results = list(ingest_logs([log], cfg, work))
+        with _captured() as buf:
+            already = work.done_record(episode, "ingest") is not None
+            results = list(ingest_logs([log], cfg, work))
         stages["ingest"] = "skipped" if already and all(st.get("skipped") for _, st in results) else "done"
-        _write_log(work, episode, "ingest", f"{log}: {results}\n")
+        _write_log(work, episode, "ingest", f"{buf.getvalue()}{log}: {stages['ingest']}: {results}\n")
         for ep, _stats in results:
             for stage in EPISODE_STAGES:
-                res = run_stage(stage, ep, cfg, work)
+                with _captured() as buf:
+                    res = run_stage(stage, ep, cfg, work)
                 stages[stage] = "skipped" if res.skipped else "done"
-                _write_log(work, ep, stage, f"{'skipped (current)' if res.skipped else 'done'}: {res.stats}\n")
+                state = "skipped (current)" if res.skipped else "done"
+                _write_log(work, ep, stage, f"{buf.getvalue()}{state}: {res.stats}\n")
     except AnnotatorError as err:
-        stages[stage] = "failed"
-        work.mark_failed(episode, stage, str(err))
-        _write_log(work, episode, stage, f"error: {err}\n")
-        return EpisodeOutcome(str(log), episode, stages, str(err), time.perf_counter() - t0)
+        return _failed(work, log, episode, stage, stages, str(err), f"{buf.getvalue()}error: {err}\n", t0)
     except Exception as err:  # a bug: keep the traceback in the log, the one line in the status
-        buf = io.StringIO()
-        traceback.print_exc(file=buf)
-        stages[stage] = "failed"
-        reason = f"internal error in stage {stage}: {type(err).__name__}: {err} (see {work.logs_dir}/{episode}.{stage}.log)"
-        work.mark_failed(episode, stage, reason)
-        _write_log(work, episode, stage, buf.getvalue())
-        return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0)
+        reason = " ".join(f"internal error in stage {stage}: {type(err).__name__}: {err} "
+                          f"(see {work.logs_dir / f'{episode}.{stage}.log'})".split())
+        return _failed(work, log, episode, stage, stages, reason, buf.getvalue() + traceback.format_exc(), t0)
     return EpisodeOutcome(str(log), episode, stages, "", time.perf_counter() - t0)
+
+
+def _failed(work: Workdir, log: Path, episode: str, stage: str, stages: dict[str, str], reason: str,
+            text: str, t0: float) -> EpisodeOutcome:
+    stages[stage] = "failed"
+    work.mark_failed(episode, stage, reason)
+    _write_log(work, episode, stage, text)
+    for later in STAGES[STAGES.index(stage) + 1:]:  # an older failure further on is moot now: pending
+        (work.status_dir / f"{episode}.{later}.failed.json").unlink(missing_ok=True)
+    return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------- progress
+
+
+class _Progress:
+    """One bar over every (episode, stage) of the run plus the shard build."""
+
+    def __init__(self, work: Workdir, episodes: list[str]) -> None:
+        import sys
+
+        from tqdm import tqdm  # a manual bar in the style of annotator.progress
+
+        self.work = work
+        self.since = time.time() - 1.0
+        self.pending = {(ep, s) for ep in episodes for s in STAGES}
+        self.bar = tqdm(total=len(self.pending) + 1, desc="run", unit="stage", file=sys.stderr,
+                        disable=not sys.stderr.isatty(), dynamic_ncols=True)
+        self.failed = 0
+
+    def _done(self, keys: Iterable[tuple[str, str]]) -> None:
+        keys = [k for k in keys if k in self.pending]
+        self.pending.difference_update(keys)
+        if keys:
+            self.bar.update(len(keys))
+
+    def poll(self) -> None:
+        if self.bar.disable:
+            return
+        seen = []
+        for ep, s in self.pending:
+            p = self.work.logs_dir / f"{ep}.{s}.log"
+            try:
+                if p.stat().st_mtime >= self.since:
+                    seen.append((ep, s))
+            except OSError:
+                continue
+        self._done(seen)
+
+    def episode(self, outcome: EpisodeOutcome) -> None:
+        self.failed += int(not outcome.ok)
+        self._done([(outcome.episode, s) for s in STAGES])
+        self.bar.set_postfix_str(f"failed {self.failed}" if self.failed else "")
+
+    def close(self) -> None:
+        self.bar.update(1)
+        self.bar.close()
 
 
 # ----------------------------------------------------------------------------------- executors
 
+Runner = Callable[[Path, PipelineConfig, Path], EpisodeOutcome]
 
-def _run_local(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: Callable[[EpisodeOutcome], None]) -> None:
+
+def _run_local(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: Callable[[EpisodeOutcome], None],
+               poll: Callable[[], None], fn: Runner = process_episode) -> None:
     if opts.workers <= 1:
         for log in logs:
-            on_done(process_episode(log, cfg, opts.work))
+            on_done(fn(log, cfg, opts.work))
         return
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx) as pool:
-        futures = [pool.submit(process_episode, log, cfg, opts.work) for log in logs]
-        for fut in cf.as_completed(futures):
-            on_done(fut.result())
+    with cf.ProcessPoolExecutor(max_workers=min(opts.workers, len(logs)), mp_context=ctx) as pool:
+        futures = {pool.submit(fn, log, cfg, opts.work): log for log in logs}
+        pending = set(futures)
+        while pending:
+            done, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
+            poll()
+            for fut in sorted(done, key=lambda f: str(futures[f])):
+                try:
+                    on_done(fut.result())
+                except cf.process.BrokenProcessPool as err:  # a worker was killed (OOM killer, signal)
+                    on_done(_infrastructure_failure(futures[fut], f"its worker process died ({err})"))
 
 
-def ray_init(address: str | None) -> Any:
-    """Connect to a cluster at ``address`` or start a small local one on 127.0.0.1."""
+def _infrastructure_failure(log: Path, why: str) -> EpisodeOutcome:
+    return EpisodeOutcome(str(log), episode_id(log), {}, f"{log}: {why}; rerun to retry it")
+
+
+def ray_init(address: str | None, num_cpus: int | None = None) -> Any:
+    """Connect to a cluster at ``address`` or start a small local one on 127.0.0.1; return ``ray``."""
     try:
         import ray
     except ImportError as err:
@@ -173,64 +304,97 @@ def ray_init(address: str | None) -> Any:
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(include_dashboard=False, log_to_driver=False, object_store_memory=200 * 1024 * 1024,
-                     _node_ip_address="127.0.0.1")
+            ray.init(include_dashboard=False, log_to_driver=False, object_store_memory=RAY_OBJECT_STORE_BYTES,
+                     num_cpus=num_cpus, _node_ip_address="127.0.0.1")
     return ray
 
 
-def _run_ray(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: Callable[[EpisodeOutcome], None]) -> None:
-    ray = ray_init(opts.address)
-    # Only a dead worker (infrastructure) is retried; an exception raised by the stage is a result.
-    remote = ray.remote(num_cpus=1, max_retries=opts.max_retries, retry_exceptions=False)(process_episode)
-    pending = [remote.remote(log, cfg, opts.work) for log in logs]
-    started_here = not opts.address
+def _run_ray(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: Callable[[EpisodeOutcome], None],
+             poll: Callable[[], None], fn: Runner = process_episode) -> None:
+    import ray as _ray_mod  # noqa: F401  (a clear MissingExtraError comes from ray_init)
+
+    started_here = not _ray_is_initialized()
+    ray = ray_init(opts.address, num_cpus=opts.workers)
     try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
+        from ray.exceptions import RayError
+
+        # Only a dead worker (infrastructure) is retried; an exception raised by a stage is a result
+        # (process_episode catches them all), so retry_exceptions stays off.
+        remote = ray.remote(num_cpus=1, max_retries=opts.max_retries, retry_exceptions=False)(fn)
+        cfg_ref = ray.put(cfg)
+        queue = list(logs)
+        in_flight: dict[Any, Path] = {}
+        while queue or in_flight:
+            while queue and len(in_flight) < opts.workers:
+                log = queue.pop(0)
+                in_flight[remote.remote(log, cfg_ref, opts.work)] = log
+            done, _ = ray.wait(list(in_flight), num_returns=1, timeout=POLL_S)
+            poll()
             for ref in done:
-                on_done(ray.get(ref))
+                log = in_flight.pop(ref)
+                try:
+                    on_done(ray.get(ref))
+                except RayError as err:  # the worker (or its node) died more often than max_retries
+                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    on_done(_infrastructure_failure(
+                        log, f"the Ray task failed {opts.max_retries + 1} times ({type(err).__name__}: {first})"))
     finally:
         if started_here:
             ray.shutdown()
 
 
+def _ray_is_initialized() -> bool:
+    try:
+        import ray
+    except ImportError:
+        return False
+    return bool(ray.is_initialized())
+
+
 def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
     """Run every log through the episode stages on the chosen executor, then shard."""
-    from annotator.progress import progress
-
     if opts.executor not in EXECUTORS:
         raise ConfigError(f"--executor: expected one of {', '.join(EXECUTORS)}, got '{opts.executor}'")
     if opts.workers < 1:
         raise ConfigError(f"--workers: must be at least 1, got {opts.workers}")
+    if opts.max_retries < 0:
+        raise ConfigError(f"max_retries: must be at least 0, got {opts.max_retries}")
+    if not opts.logs:
+        raise ConfigError("annotate run: no logs given; pass MCAP files, ROS 1 bags or ROS 2 bag folders")
     t0 = time.perf_counter()
+    # Absolute paths: Ray workers (possibly on other nodes) do not share the driver's working folder.
+    opts = RunOptions(**{**opts.__dict__, "work": Path(opts.work).resolve(), "out": Path(opts.out).resolve()})
     work = Workdir(opts.work)
     work.save_pipeline(cfg)
     logs = sorted({Path(p).resolve() for p in opts.logs})
     ids = [episode_id(p) for p in logs]
     dup = {i for i in ids if ids.count(i) > 1}
     if dup:
-        raise ConfigError(f"two logs map to the same episode id '{sorted(dup)[0]}'; rename one of them")
+        name = sorted(dup)[0]
+        both = [str(p) for p, i in zip(logs, ids, strict=True) if i == name]
+        raise ConfigError(f"{both[0]} and {both[1]} map to the same episode id '{name}'; rename one of them")
     outcomes: list[EpisodeOutcome] = []
-    bar = progress(range(len(logs)), desc="episodes", unit="episode")
-    it = iter(bar)
+    bar = _Progress(work, ids)
 
     def on_done(outcome: EpisodeOutcome) -> None:
         outcomes.append(outcome)
-        next(it, None)
+        bar.episode(outcome)
 
-    if opts.executor == "local":
-        _run_local(logs, cfg, opts, on_done)
-    else:
-        _run_ray(logs, cfg, opts, on_done)
-    for _ in it:  # close the bar
-        pass
-    outcomes.sort(key=lambda o: o.episode)
-    complete = [o.episode for o in outcomes if o.ok]
-    summary: dict[str, Any] = {}
-    if complete and (opts.include_failed or len(complete) == len(outcomes)):
-        from annotator.stages.shard import build_shards
+    try:
+        if opts.executor == "local":
+            _run_local(logs, cfg, opts, on_done, bar.poll)
+        else:
+            _run_ray(logs, cfg, opts, on_done, bar.poll)
+        outcomes.sort(key=lambda o: o.episode)
+        complete = [o.episode for o in outcomes if o.ok]
+        summary: dict[str, Any] = {}
+        if complete and (opts.include_failed or len(complete) == len(outcomes)):
+            from annotator.stages.shard import build_shards
 
-        summary = build_shards(work, cfg, complete, opts.out)
+            remove_stale_temporaries(opts.out.parent, prefix=f".{opts.out.name}.")
+            summary = build_shards(work, cfg, complete, opts.out)
+    finally:
+        bar.close()
     return RunResult(tuple(outcomes), summary, time.perf_counter() - t0)
 
 
@@ -244,17 +408,22 @@ class StatusReport:
     table: dict[str, dict[str, str]]
     failures: dict[tuple[str, str], str]
 
-    def render(self) -> str:
-        lines = [f"work folder {self.work}: {len(self.table)} episodes"]
-        header = f"  {'episode':40s} " + " ".join(f"{s:8s}" for s in STAGES)
-        lines.append(header)
-        for ep, row in sorted(self.table.items()):
-            lines.append(f"  {ep:40s} " + " ".join(f"{row.get(s, 'pending'):8s}" for s in STAGES))
-        totals: dict[str, int] = {}
+    def counts(self) -> dict[str, dict[str, int]]:
+        """stage -> {"done": n, "stale": n, "failed": n, "pending": n}."""
+        out = {s: {"done": 0, "stale": 0, "failed": 0, "pending": 0} for s in STAGES}
         for row in self.table.values():
             for s in STAGES:
-                totals[row.get(s, "pending")] = totals.get(row.get(s, "pending"), 0) + 1
-        lines.append("  totals: " + ", ".join(f"{k} {v}" for k, v in sorted(totals.items())))
+                out[s][row.get(s, "pending")] += 1
+        return out
+
+    def render(self) -> str:
+        lines = [f"work folder {self.work}: {len(self.table)} episodes"]
+        width = max([len("episode"), *(len(e) for e in self.table)])
+        lines.append(f"  {'episode':{width}s}  " + " ".join(f"{s:8s}" for s in STAGES))
+        for ep, row in sorted(self.table.items()):
+            lines.append(f"  {ep:{width}s}  " + " ".join(f"{row.get(s, 'pending'):8s}" for s in STAGES))
+        for s, c in self.counts().items():
+            lines.append(f"  {s:7s} " + "  ".join(f"{k} {v}" for k, v in c.items()))
         for (ep, stage), reason in sorted(self.failures.items()):
             lines.append(f"  FAILED {ep} [{stage}]: {reason} (log: {self.work / 'logs' / f'{ep}.{stage}.log'})")
         return "\n".join(lines)
@@ -263,7 +432,7 @@ class StatusReport:
 def _episode_names(work: Workdir) -> Iterable[str]:
     names = set()
     if work.episodes_dir.is_dir():
-        names |= {p.name for p in work.episodes_dir.iterdir() if p.is_dir()}
+        names |= {p.name for p in work.episodes_dir.iterdir() if p.is_dir() and not p.name.startswith(".")}
     if work.status_dir.is_dir():
         names |= {p.name.rsplit(".", 3)[0] for p in work.status_dir.glob("*.failed.json")}
     return sorted(names)
@@ -271,6 +440,7 @@ def _episode_names(work: Workdir) -> Iterable[str]:
 
 def status_report(work_root: Path) -> StatusReport:
     """What is done, stale (done with another config or input), failed or pending, per episode."""
+    from annotator.stages.ingest import CONFIG_SECTIONS as INGEST_SECTIONS
     from annotator.stages.runner import EPISODE_STAGES, stage_hashes
 
     work = Workdir(work_root)
@@ -293,7 +463,8 @@ def status_report(work_root: Path) -> StatusReport:
                     row[stage] = "done" if work.is_current(ep, stage, ch, ih) else "stale"
                 except AnnotatorError:
                     row[stage] = "stale"
-            else:
-                row[stage] = "done"
+            else:  # ingest: the log is not at hand here; the config part of its marker is checked
+                current = rec.get("config_hash") == cfg.section_hash(*INGEST_SECTIONS)
+                row[stage] = "done" if current else "stale"
         table[ep] = row
     return StatusReport(Path(work_root), table, failures)

@@ -311,7 +311,7 @@ def _check_images(report: Report, fpath: Path, t: pa.Table, row0: int, cols: dic
                   sample: int | None) -> None:
     import cv2
 
-    for col, (name, cam) in cols.items():
+    for col, (_name, cam) in cols.items():
         if col not in t.schema.names:
             continue
         enc = cam.get("rgb_encoding", "jpeg")
@@ -337,7 +337,7 @@ def _check_depth(report: Report, fpath: Path, t: pa.Table, row0: int, cols: dict
                  sample: int | None) -> None:
     import cv2
 
-    for col, (name, cam) in cols.items():
+    for col, (_name, cam) in cols.items():
         if col not in t.schema.names:
             continue
         d = cam.get("depth") or {}
@@ -393,5 +393,5 @@ def _check_stats(report: Report, where: Path, stats: dict[str, Any], accs: dict[
         order = (arrs["min"] <= arrs["q01"] + 1e-9) & (arrs["q01"] <= arrs["q99"] + 1e-9) & \
             (arrs["q99"] <= arrs["max"] + 1e-9) & (arrs["std"] >= 0)
         if not order.all():
-            j = int(np.flatnonzero(~order)[0])
-            report.add("stats", f"{where}: '{key}' dimension {j}: min <= q01 <= q99 <= max or std >= 0 does not hold")
+            bad = int(np.flatnonzero(~order)[0])
+            report.add("stats", f"{where}: '{key}' dimension {bad}: min <= q01 <= q99 <= max or std >= 0 does not hold")

@@ -68,6 +68,8 @@ def simulate(res: str, seconds: float, out: Path) -> Path:
     from annotator.stages.runner import run_stage
     from annotator.workdir import Workdir
 
+    if (out / "work" / "episodes").is_dir() and Workdir(out / "work").episodes():  # --keep: reuse
+        return out / "work"
     opts = SimOptions.parse(task="food_preparation", variant=1, episodes=1, seconds=seconds, resolution=res,
                             fmt="mcap", seed=0, out=out / "logs")
     (log,) = simulate(opts)
@@ -117,7 +119,7 @@ def bench_accuracy(resolutions: list[str], seconds: float, keep: Path | None) ->
           f"{seconds:g} s episodes; resting / moving (carried) objects")
     print(f"{'resolution':10s} {'detector noise':24s} {'mode':9s} {'rest med':>8s} {'rest p95':>8s} "
           f"{'move med':>8s} {'move p95':>8s} {'n rest':>6s} {'n move':>6s} {'missed':>6s} {'graph s':>7s}")
-    for res, noise_name, mode, r, m, dt, frames, missed in rows:
+    for res, noise_name, mode, r, m, dt, _frames, missed in rows:
         print(f"{res:10s} {noise_name:24s} {mode:9s} {r['median_mm']:8.1f} {r['p95_mm']:8.1f} {m['median_mm']:8.1f} "
               f"{m['p95_mm']:8.1f} {r['n']:6d} {m['n']:6d} {missed:6d} {dt:7.1f}")
     print("(graph s: wall time of the graph stage for the whole episode, "
@@ -130,7 +132,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--fk-batch", type=int, default=10_000)
     ap.add_argument("--fk-ref", type=int, default=500)
-    ap.add_argument("--keep", type=Path, default=None, help="keep the work folders here")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep the work folders here (and reuse the simulated episodes found there)")
     ap.add_argument("--skip-accuracy", action="store_true")
     args = ap.parse_args()
     bench_fk(args.fk_batch, args.fk_ref)

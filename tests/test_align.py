@@ -517,6 +517,9 @@ def test_sim_wrist_frames_pair_with_the_render_nearest_in_true_time(staged_work:
         w_t, w_render, _ = read_truth(streams, cam)
         true_partner = nearest(w_t, h_t[h_idx])  # over every render, dropped or not
         dist = np.abs(w_t[true_partner] - h_t[h_idx])
+        # The simulator triggers the cameras of one robot within a few ms of each other, so the wrist
+        # render nearest in true time is the one rendered at the same simulation tick as the head's.
+        assert (w_render[true_partner] == h_render[h_idx]).all()
         rgb_t = pq.read_table(streams / f"{cam}.rgb.parquet", columns=["stamp_ns"])["stamp_ns"].to_numpy()
         rows, valid = t[f"{cam}.rgb.row"].to_pylist(), col(t, f"{cam}.rgb.valid")
         dropped = set(meta["dropped_frames"][cam])
@@ -538,7 +541,6 @@ def test_sim_wrist_frames_pair_with_the_render_nearest_in_true_time(staged_work:
 
 
 def test_sim_state_matches_the_true_trajectory(staged_work: Callable[..., Path]) -> None:
-    from annotator.sim.generate import JITTER_CLIP_NS
 
     work, episode, streams, _ = sim_streams(staged_work("align"))
     t = align.read_frames(work.stage_dir(episode, "align") / align.FRAMES_FILE)
@@ -548,16 +550,9 @@ def test_sim_state_matches_the_true_trajectory(staged_work: Callable[..., Path])
     state = col(t, "state")
     assert col(t, "state.valid").all()
     err = np.abs(state - h_q[h_idx])
-    # Header stamps of both the camera and the joints carry jitter (clipped at 1 ms): at up to 2 rad/s
-    # that alone moves the true value by ~2e-3 rad. The bound is 1e-3 plus what the stamp errors explain.
-    js = pq.read_table(streams / "joint_state.parquet", columns=["stamp_ns", "name", "velocity"])
-    names = js["name"][0].as_py()
-    vel = np.array(js["velocity"].to_pylist())[:, [names.index(j) for j in align.frame_meta(t)["joints"]]]
-    speed = np.abs(vel[nearest(js["stamp_ns"].to_numpy(), ref)])
-    stamp_err_s = (np.abs(h_t[h_idx] - ref)[:, None] + JITTER_CLIP_NS) / 1e9
-    assert (err <= 1e-3 + speed * stamp_err_s).all()
-    slow = speed.max(axis=1) < 0.2
-    assert slow.sum() > 20 and err[slow].max() < 1e-3
+    # Camera header jitter is clipped at 0.3 ms and joint stamps at 0.05 ms: the interpolated state
+    # must match the simulator's true joint vector of the head render to 1e-3 rad on every frame.
+    assert err.max() < 1e-3, f"max error {err.max():.2e} rad at frame {int(np.argmax(err.max(axis=1)))}"
     assert np.median(err) < 1e-4
 
 

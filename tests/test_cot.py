@@ -268,7 +268,7 @@ def expected_step(scripts: tuple[Script, ...], t: int) -> tuple[str, str, str] |
 def full_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Workdir, PipelineConfig, str, dict[str, Any]]:
     root = tmp_path_factory.mktemp("cot_full")
     work, cfg, ep = make_episode(root, FULL, ("egg", "tomato", "fish", "pepper"), missed={3: ("fish",)},
-                                 hidden_while_held=(45, 58))
+                                 hidden_while_held=(45, 61))
     res = run_stage("cot", ep, cfg, work)
     return work, cfg, ep, res.stats
 
@@ -323,9 +323,12 @@ def test_future_fields_equal_the_graph_and_state_at_t_prime(full_run: Any) -> No
         for e in r["future_state"]["end_effectors"]:
             assert e["position"] == pos[labels.index(e["name"])]
     assert n_clamped == stats["clamped"] == 100 - 70  # t'' = t + 30 > 99 from t = 70 on
-    # The fish is held out of view at t' = 50..: its future position is unknown there, not stale.
-    assert next(o for o in recs[20]["future_objects"] if o["label"] == "fish")["position"] is not None
-    assert recs[40]["future_frame"] == 60 and any(o["position"] for o in recs[40]["future_objects"])
+    # The pepper is held out of view at t' = 60 (hidden 45..60): its future is unknown, not stale.
+    assert recs[35]["future_frame"] == 60
+    assert next(o for o in recs[35]["future_objects"] if o["label"] == "pepper") == {
+        "label": "pepper", "position": None, "bbox": None}
+    assert "pepper not visible" in table.column("text")[35].as_py().split("\n")[5]
+    assert next(o for o in recs[35]["future_objects"] if o["label"] == "fish")["position"] is not None
 
 
 def test_text_has_tagged_sections_and_fixed_precision(full_run: Any) -> None:
@@ -429,6 +432,21 @@ def test_cli_verb_runs_the_stage(tmp_path: Path) -> None:
     assert (work.stage_dir(ep, "cot") / "DONE.json").is_file()
     res = CliRunner().invoke(app, ["cot", "--work", str(work.root)])
     assert "current, skipped" in res.output
+
+
+def test_inconsistent_inputs_are_one_line_errors(tmp_path: Path) -> None:
+    from annotator.errors import SchemaError, WorkdirError
+
+    work, cfg, ep = make_episode(tmp_path, FULL, ("fish", "pepper"), n=40)
+    path = work.stage_dir(ep, "graph") / "graph.parquet"
+    graph = pq.read_table(path)
+    shuffled = graph.set_column(0, "frame_index", pa.array(list(range(1, 41)), pa.int64()))
+    pq.write_table(shuffled, path)
+    with pytest.raises(SchemaError, match=r"graph\.parquet: frame_index is not 0\.\.N-1"):
+        run_stage("cot", ep, cfg, work)
+    (work.stage_dir(ep, "graph") / "DONE.json").unlink()
+    with pytest.raises(WorkdirError, match="annotate graph --work"):
+        run_stage("cot", ep, cfg, work)
 
 
 def test_config_errors_name_the_key(tmp_path: Path) -> None:

@@ -121,6 +121,37 @@ def test_default_centroid_mode_meets_the_accuracy_bar_and_beats_the_centre_pixel
     assert c_med >= 2 * med and c_med > 12.0, (c_med, med)
 
 
+@pytest.mark.slow
+def test_default_mode_accuracy_at_320x240(staged_work: Callable[..., Path], tmp_path: Path) -> None:
+    work, episode = _copy(staged_work("align", resolution="320x240"), tmp_path / "w")
+    run_stage("graph", episode, _cfg(), work)
+    for moving in (False, True):
+        med, p95, n = _errors_mm(work, episode, moving)
+        assert n >= 30 and med <= MEDIAN_MM and p95 <= P95_MM, (moving, med, p95)
+
+
+def test_held_object_rule_needs_the_object_between_the_fingers_around_the_tcp() -> None:
+    from annotator.stages.graph import GripperStates, held_by
+
+    tcp = np.array([[[0.5, 0.0, 0.8]]])
+    states = GripperStates(tcp=tcp, axis=np.array([[[0.0, 1.0, 0.0]]]),
+                           opening=np.array([[0.05]]), approach=np.array([[[0.0, 0.0, -1.0]]]))
+    rng = np.random.default_rng(0)
+    # The visible ends of an object held across its width: beside the hand, between the fingers.
+    held = tcp[0, 0] + np.c_[rng.choice([-1, 1], 50) * rng.uniform(0.03, 0.07, 50), rng.uniform(-0.02, 0.02, 50),
+                             rng.uniform(-0.015, 0.015, 50)]
+    assert held_by(held, states, 0, 0.05) == 0
+    # A plate under the fingers: close to the TCP but far wider than the fingers' opening.
+    plate = np.c_[rng.uniform(0.37, 0.63, 200), rng.uniform(-0.13, 0.13, 200), np.full(200, 0.8 - 0.025)]
+    assert held_by(plate, states, 0, 0.05) is None
+    # An object below the fingertips (the approach, before the grasp): not around the TCP.
+    below = held - np.array([0.0, 0.0, 0.045])
+    assert held_by(below, states, 0, 0.05) is None
+    assert held_by(held, states, 0, 0.0) is None  # the rule off
+    far = held + np.array([0.0, 0.0, 0.2])
+    assert held_by(far, states, 0, 0.05) is None
+
+
 def test_invalid_depth_keeps_object_nodes_flagged_not_at_the_origin(graphed: tuple[Workdir, str]) -> None:
     work, episode = graphed
     cfg = _cfg(min_depth_m=0.1, max_depth_m=0.3)  # everything on the table is farther than 0.3 m

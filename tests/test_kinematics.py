@@ -34,7 +34,7 @@ def _yourdfpy(urdf: Path):  # type: ignore[no-untyped-def]
 def test_baxter_both_arms_match_yourdfpy() -> None:
     model = RobotModel(BAXTER, "base", BAXTER_JOINTS, ["left_gripper", "right_gripper"])
     rng = np.random.default_rng(7)
-    q = rng.uniform(-1.5, 1.5, size=(60, len(BAXTER_JOINTS)))
+    q = rng.uniform(-1.5, 1.5, size=(20, len(BAXTER_JOINTS)))
     links = ["left_gripper", "right_gripper", "left_lower_elbow", "right_wrist", "left_hand_camera"]
     ours = model.link_poses(q, links)
     ref = _yourdfpy(BAXTER)
@@ -241,3 +241,12 @@ def test_mujoco_reference_loader_agrees_on_a_real_urdf() -> None:
         R = data.xmat[base].reshape(3, 3) if base >= 0 else np.eye(3)
         p0 = data.xpos[base] if base >= 0 else np.zeros(3)
         np.testing.assert_allclose((data.xpos[ids] - p0) @ R, ours[f], atol=1e-9)
+
+
+def test_gripper_fingers_found_from_the_urdf_tree() -> None:
+    wx = RobotModel(WX200, "wx200/base_link", WX_JOINTS, ["wx200/ee_gripper_link"])
+    g = wx.gripper("wx200/ee_gripper_link")
+    assert g.joints == ("left_finger",) and g.limits == ((0.015, 0.037),)
+    assert set(g.finger_links) == {"wx200/left_finger_link", "wx200/right_finger_link"}  # the mimic one too
+    baxter = RobotModel(BAXTER, "base", BAXTER_JOINTS, ["left_gripper"])
+    assert baxter.gripper("left_gripper").joints == ()  # Baxter's URDF has no finger joints

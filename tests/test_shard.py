@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from _synthetic import CAMERAS, Synthetic, make_work
+
 from annotator import schemas
 from annotator.errors import WorkdirError
 from annotator.stages.shard import action_chunks, build_shards, depth_to_mm, split_episodes
@@ -216,3 +216,33 @@ def test_shard_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: 
                     strict=True):
         np.testing.assert_array_equal(np.float32(s), np.float32(by_frame[f]))
     assert os.path.getsize(tmp_path / "S" / "meta" / "stats.json") > 0
+
+
+def test_simulated_images_null_exactly_where_align_paired_nothing(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("annotator.stages.cot")
+    from annotator.workdir import Workdir
+
+    work = Workdir(staged_work("cot"))
+    cfg = work.load_pipeline()
+    build_shards(work, cfg, work.episodes(), tmp_path / "S")
+    (ep,) = work.episodes()
+    t = pq.read_table(tmp_path / "S" / "data" / "shard-00000.parquet")
+    frames = pq.read_table(work.stage_dir(ep, "align") / "frames.parquet")
+    pos = {f: i for i, f in enumerate(frames.column("frame_index").to_pylist())}
+    kept = [pos[f] for f in t.column("frame_index").to_pylist()]
+    for cam in cfg.cameras:
+        rows = frames.column(f"{cam}.rgb.row").to_pylist()
+        unmatched = [rows[i] is None for i in kept]
+        assert [v is None for v in t.column(f"observation.images.{cam}").to_pylist()] == unmatched
+        ingest = pq.read_table(work.stage_dir(ep, "ingest") / "streams" / f"{cam}.rgb.parquet", columns=["data"])
+        i = next(j for j, u in enumerate(unmatched) if not u)
+        assert t.column(f"observation.images.{cam}")[i].as_py() == ingest.column("data")[rows[kept[i]]].as_py()
+    assert not any(v is None for v in t.column(f"observation.images.{cfg.align.reference}").to_pylist())
+
+
+def test_missing_upstream_stage_names_the_command(tmp_path: Path) -> None:
+    s = make_work(tmp_path / "w", n_episodes=1, frames=12)
+    (s.work.stage_dir(s.episodes[0], "cot") / "DONE.json").unlink()
+    with pytest.raises(WorkdirError, match=r"no complete 'cot' output; run 'annotate cot"):
+        build_shards(s.work, s.cfg, s.episodes, tmp_path / "S")
+    assert not (tmp_path / "S").exists()

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from annotator.errors import ConfigError
+from annotator.errors import ConfigError, LogError
 from annotator.sim.generate import KEEP_EDGE_FRAMES, SimOptions
 
 CAMS = ("head", "left_wrist", "right_wrist")
@@ -483,7 +483,7 @@ def test_same_options_give_identical_logs_and_seeds_differ(tmp_path: Path) -> No
     md_a, md_c = metadata_of(read_mcap(a)[1]), metadata_of(read_mcap(c)[1])
     assert md_a["initial_poses"] != md_c["initial_poses"]
     assert md_a["start_ns"] != md_c["start_ns"]
-    with pytest.raises(Exception, match="already exists"):
+    with pytest.raises(LogError, match="already exists"):
         run("a", 0)
 
 
@@ -570,3 +570,43 @@ def test_grasped_targets_follow_their_gripper_in_the_ground_truth(sim_log: Calla
         assert max(d) < 0.03, label  # held between the fingers
         assert np.std(d) < 0.004, label  # and rigidly so
         assert lifted[label] > 20, label
+
+
+def test_cli_sim_reports_a_bad_option_in_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from annotator.cli import main
+
+    monkeypatch.setattr("sys.argv", ["annotate", "sim", "--variant", "7", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as info:
+        main()
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--variant" in err
+    assert not any(tmp_path.iterdir())
+
+
+def test_outfit_v1_both_targets_end_in_the_basket(sim_log: Callable[..., Path]) -> None:
+    _types, msgs, _meta, _p = read_mcap(sim_log(task="outfit_selection"))
+    md = metadata_of(msgs)
+    assert md["instruction"] == "It is a hot day today. Get me something to wear."
+    assert set(md["assignments"]) == {"t-shirt", "shorts"}
+    assert set(md["assignments"].values()) == {"left", "right"}
+    labels = [o["label"] for o in md["objects"]]
+    assert labels == ["sweater", "t-shirt", "shorts", "basket"]
+    first = msgs["/sim/truth/object_poses"][0][1].poses
+    last = msgs["/sim/truth/object_poses"][-1][1].poses
+    p0 = np.array([[p.position.x, p.position.y, p.position.z] for p in first])
+    p1 = np.array([[p.position.x, p.position.y, p.position.z] for p in last])
+    basket = labels.index("basket")
+    bsize = np.array(md["objects"][basket]["size"])
+    bq = last[basket].orientation
+    R = quat_matrix(bq.x, bq.y, bq.z, bq.w)
+    for label in ("t-shirt", "shorts"):
+        i = labels.index(label)
+        local = R.T @ (p1[i] - p1[basket])  # inside the basket's walls, resting low in it
+        assert np.all(np.abs(local[:2]) < bsize[:2] / 2), label
+        assert -bsize[2] / 2 < local[2] < 0.0, label
+        assert p0[i, 2] > p1[i, 2] + 0.05, label  # it came from the raised rack
+    sweater = labels.index("sweater")
+    assert np.linalg.norm(p1[sweater] - p0[sweater]) < 0.005

@@ -10,14 +10,20 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
+from _synthetic import make_work
 from torch.utils.data import DataLoader
 
-from _synthetic import make_work
 from annotator.errors import WorkdirError
 from annotator.stages.shard import build_shards
 from annotator.train.dataset import DatasetOptions, ShardDataset, collate
 from annotator.train.loop import TrainOptions, train_model
-from annotator.train.model import GraphCoTModel, GraphEncoder, ModelConfig, integrate_flow, normalized_adjacency
+from annotator.train.model import (
+    GraphCoTModel,
+    GraphEncoder,
+    ModelConfig,
+    integrate_flow,
+    normalized_adjacency,
+)
 from annotator.train.policy import GraphCoTPolicy, observation_from_shard_row
 
 # Small enough for a CPU test: 32x24 images, 8x8 patches (12 tokens per camera), width 32.
@@ -141,9 +147,9 @@ def test_cot_head_gets_no_gradient_when_every_sample_drops_it(shards: Path) -> N
 
 
 def test_train_losses_fall_and_policy_infers(shards: Path, tmp_path: Path) -> None:
-    res = train_model(TrainOptions(shards=shards, out=tmp_path / "run", steps=250, cot_dropout=0.5, seed=0, **FAST))
+    res = train_model(TrainOptions(shards=shards, out=tmp_path / "run", steps=200, cot_dropout=0.5, seed=0, **FAST))
     log = json.loads((tmp_path / "run" / "train_log.json").read_text())["steps"]
-    assert len(log) == 250
+    assert len(log) == 200
     start_a = np.mean([s["action_loss"] for s in log[:5]])
     end_a = np.mean([s["action_loss"] for s in log[-25:]])
     start_c = np.mean([s["cot_loss"] for s in log[:5] if s["cot_loss"] is not None])
@@ -174,3 +180,25 @@ def test_p1_never_applies_the_cot_loss(shards: Path, tmp_path: Path) -> None:
     log = json.loads((tmp_path / "p1" / "train_log.json").read_text())["steps"]
     assert all(s["cot_applied"] == 0.0 and s["cot_loss"] is None for s in log)
     assert all(s["loss"] == pytest.approx(s["action_loss"]) for s in log)
+
+
+def test_train_on_a_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("annotator.sim.generate")
+    pytest.importorskip("annotator.stages.cot")
+    from annotator.workdir import Workdir
+
+    work = Workdir(staged_work("cot"))
+    build_shards(work, work.load_pipeline(), work.episodes(), tmp_path / "S")
+    train_model(TrainOptions(shards=tmp_path / "S", out=tmp_path / "run", steps=150, cot_dropout=0.5, seed=0, **FAST))
+    log = json.loads((tmp_path / "run" / "train_log.json").read_text())["steps"]
+    start_a = np.mean([s["action_loss"] for s in log[:5]])
+    end_a = np.mean([s["action_loss"] for s in log[-25:]])
+    start_c = np.mean([s["cot_loss"] for s in log[:5] if s["cot_loss"] is not None])
+    end_c = np.mean([s["cot_loss"] for s in log[-25:] if s["cot_loss"] is not None])
+    assert end_a < 0.5 * start_a and end_c < 0.5 * start_c, (start_a, end_a, start_c, end_c)
+    policy = GraphCoTPolicy.load(tmp_path / "run" / "checkpoint.pt")
+    info = json.loads((tmp_path / "S" / "meta" / "info.json").read_text())
+    J, H = len(info["robot"]["joints"]), info["action_horizon"]
+    row = pq.read_table(tmp_path / "S" / "data" / "shard-00000.parquet").slice(0, 1).to_pylist()[0]
+    step = policy.step(observation_from_shard_row(row, policy.transform.cameras, J, H))
+    assert step.actions.shape == (H, J) and isinstance(step.cot, str)

@@ -11,9 +11,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from _synthetic import make_work
 from typer.testing import CliRunner
 
-from _synthetic import make_work
 from annotator import schemas
 from annotator.cli import app
 from annotator.stages.shard import build_shards

@@ -128,14 +128,17 @@ def synthetic_episode(frames: int = 24) -> EpisodeView:
                 [0.5, -0.1, 0.02 * f],
             ]
         )
-        bad = f % 5 == 0
+        bad = f % 5 == 0  # the pepper's depth is invalid: no position (NaN), as the graph stage stores it
+        if bad:
+            pos[5] = np.nan
+        stale = f % 6 == 1  # a joint node kept at a stale position, flagged
         graphs.append(
             GraphFrame(
                 pos,
                 ("joint", "joint", "joint", "end_effector", "object", "object"),
                 ("j1", "j2", "j3", "ee", "fish", "pepper"),
-                np.array([1, 1, 1, 1, 1, not bad], bool),
-                ("", "", "", "", "", "depth out of range" if bad else ""),
+                np.array([not stale, 1, 1, 1, 1, not bad], bool),
+                ("stale" if stale else "", "", "", "", "", "depth out of range" if bad else ""),
                 np.array([[0, 1], [1, 2], [2, 3], [3, 4], [3, 5]], np.int32),
                 (
                     {"label": "fish", "score": 0.9, "bbox": [1.0, 1.0, 5.0, 5.0], "valid": True},
@@ -145,6 +148,7 @@ def synthetic_episode(frames: int = 24) -> EpisodeView:
                         "bbox": [8.0, 2.0, 12.0, 6.0],
                         "valid": not bad,
                         "reason": "depth",
+                        "node": 5,
                     },
                 ),
             )
@@ -232,11 +236,27 @@ def test_synthetic_recording_round_trip(tmp_path: Path) -> None:
     bad = by_frame(got["/world/graph/invalid_nodes"], "Points3D:labels")
     for f, g in enumerate(ep.graph.graphs):
         np.testing.assert_allclose(np.asarray(robot[f]), g.positions[:4], rtol=1e-6, atol=1e-7)
-        np.testing.assert_allclose(np.asarray(objs[f]), g.positions[4:], rtol=1e-6, atol=1e-7)
-        assert bad.get(f, []) == (["pepper ✗ depth out of range"] if f % 5 == 0 else [])
+        finite = np.isfinite(g.positions[4:]).all(axis=1)
+        np.testing.assert_allclose(
+            np.asarray(objs[f]).reshape(-1, 3), g.positions[4:][finite], rtol=1e-6, atol=1e-7
+        )
+        assert bad.get(f, []) == (["j1 ✗ stale"] if f % 6 == 1 else [])
+    # an object node without a position: a red ray from the camera through its box centre
+    rays = by_frame(got["/world/graph/invalid_rays"], "LineStrips3D:strips")
+    ray_labels = by_frame(got["/world/graph/invalid_rays"], "LineStrips3D:labels")
+    assert sorted(f for f, r in rays.items() if r) == [f for f in range(F) if f % 5 == 0]
+    for f in range(0, F, 5):
+        (ray,) = rays[f]
+        assert ray_labels[f] == ["pepper ✗ depth out of range"]
+        d = np.linalg.inv(head.K) @ [10.0, 4.0, 1.0]  # box centre; the head's rotation is the identity
+        np.testing.assert_allclose(ray[0], head.T_base_cam[f, :3, 3], atol=1e-6)
+        np.testing.assert_allclose(ray[1], head.T_base_cam[f, :3, 3] + 2.0 * d / np.linalg.norm(d), atol=1e-5)
     kin = by_frame(got["/world/graph/kinematic_edges"], "LineStrips3D:strips")
     obj_edges = by_frame(got["/world/graph/object_edges"], "LineStrips3D:strips")
-    assert all(len(kin[f]) == 3 and len(obj_edges[f]) == 2 for f in range(F))
+    assert all(len(kin[f]) == 3 for f in range(F))
+    assert all(
+        len(obj_edges[f]) == (1 if f % 5 == 0 else 2) for f in range(F)
+    )  # none to a node without position
     labels = by_frame(got["/world/cameras/head/image/detections"], "Boxes2D:labels")
     assert labels[0] == ["fish 0.90", "pepper 0.80 ✗ depth"] and labels[1] == ["fish 0.90", "pepper 0.80"]
     # the imagined future beside the actual positions at t'
@@ -491,7 +511,8 @@ def test_view_shards(staged_work: Any, tmp_path: Path) -> None:
 
 
 def test_view_before_graph_poses_cameras_by_kinematics(staged_work: Any, tmp_path: Path) -> None:
-    """With ingest and align only: images, time series, and the cameras posed by FK of the URDF."""
+    """With ingest and align only: images, time series, and the cameras posed by FK of the URDF;
+    then with ingest alone."""
     from annotator.workdir import Workdir
 
     work = Workdir(staged_work("align"))
@@ -504,6 +525,19 @@ def test_view_before_graph_poses_cameras_by_kinematics(staged_work: Any, tmp_pat
     assert temporal_rows(got["/world/cameras/left_wrist"]) > 0
     head = by_frame(got["/world/cameras/head"], "Transform3D:translation")
     assert len({tuple(np.round(np.ravel(v), 6)) for v in head.values()}) == 1  # fixed on the torso
+    # ingest alone: the reference camera's images define the frames, the 150 Hz streams are all there
+    import pyarrow.parquet as pq
+
+    episode = work.episodes()[0]
+    shutil.rmtree(Workdir(tmp_work).stage_dir(episode, "align"))
+    got = read_rrd(view_episode(ViewOptions(work=tmp_work, save=tmp_path / "i.rrd")))  # type: ignore[arg-type]
+    streams = Workdir(tmp_work).stage_dir(episode, "ingest") / "streams"
+    n_head = pq.read_metadata(streams / "head.rgb.parquet").num_rows
+    assert temporal_rows(got["/world/cameras/head/image/rgb"]) == n_head
+    assert temporal_rows(got["/world/cameras/left_wrist/image/rgb"]) == n_head  # nearest image per frame
+    assert not any(p.startswith("/timeseries/align") for p in got)
+    n_state = pq.read_metadata(streams / "joint_state.parquet").num_rows
+    assert temporal_rows(got["/timeseries/joints/left_joint1/state"]) == n_state
 
 
 def test_connect_streams_to_a_running_viewer(tmp_path: Path) -> None:

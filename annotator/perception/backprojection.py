@@ -231,9 +231,20 @@ OCCLUSION_STEP_M = 0.01
 def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float) -> float:
     """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
     ``OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there."""
+    rows, cols = np.nonzero(mask)
+    if rows.size == 0:
+        return 0.0
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    H, W = mask.shape
+    # The mask's bounding box plus a one-pixel ring (NaN beyond the image).
+    pad_m = np.zeros((r1 - r0 + 2, c1 - c0 + 2), dtype=bool)
+    pad_m[1:-1, 1:-1] = mask[r0:r1, c0:c1]
+    pad_d = np.full(pad_m.shape, np.nan)
+    rr0, rr1, cc0, cc1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
+    pad_d[rr0 - r0 + 1: rr1 - r0 + 1, cc0 - c0 + 1: cc1 - c0 + 1] = depth[rr0:rr1, cc0:cc1]
+    mask = mask[r0:r1, c0:c1]
+    depth = depth[r0:r1, c0:c1]
     h, w = mask.shape
-    pad_m = np.pad(mask, 1, constant_values=False)
-    pad_d = np.pad(depth.astype(np.float64), 1, constant_values=np.nan)
     edge = np.zeros_like(mask)
     occ = np.zeros_like(mask)
     with np.errstate(invalid="ignore"):

@@ -30,14 +30,21 @@ DROP_RATE = 0.02
 # Frames at each end of the episode that are never dropped.
 KEEP_EDGE_FRAMES = 3
 # Header-stamp jitter (std, clip) and transport delays (uniform ranges), nanoseconds.
-JITTER_STD_NS = 300_000
-JITTER_CLIP_NS = 1_000_000
+# Cameras are hardware-stamped (a little jitter), the joint streams carry the controller's tick stamp
+# (less); both are well below the 1 ms that would move a joint at 2 rad/s by 2e-3 rad.
+JITTER_STD_NS = 100_000
+JITTER_CLIP_NS = 300_000
+JOINT_JITTER_STD_NS = 20_000
+JOINT_JITTER_CLIP_NS = 50_000
 IMAGE_DELAY_NS = (5_000_000, 30_000_000)
 JOINT_DELAY_NS = (200_000, 2_000_000)
 TRUTH_DELAY_NS = 1_000_000
 # Camera clock drift (relative, uniform +-) and phase offset range (s) of the first frame.
 CLOCK_DRIFT = 2e-4
 PHASE_RANGE_S = (0.001, 0.030)
+# Phase of the other cameras relative to the first (the reference): the cameras of one robot are
+# triggered close together, but not phase-locked to each other or to the 150 Hz stream.
+RELATIVE_PHASE_S = 0.005
 # Episode start: a realistic Unix epoch (2023-11-14T22:13:20Z) plus a seed-derived offset.
 EPOCH_BASE_NS = 1_700_000_000_000_000_000
 # JPEG quality of the colour images (compressed_image_transport's default in ROS 1).
@@ -167,8 +174,9 @@ def camera_clocks(
     seconds: float, physics_hz: int, rng: np.random.Generator, cameras: list[str]
 ) -> dict[str, CameraClock]:
     clocks = {}
-    for cam in cameras:
-        phase = rng.uniform(*PHASE_RANGE_S)
+    first_phase = rng.uniform(*PHASE_RANGE_S)
+    for i, cam in enumerate(cameras):
+        phase = first_phase if i == 0 else max(0.0, first_phase + rng.uniform(-RELATIVE_PHASE_S, RELATIVE_PHASE_S))
         period = (1.0 + rng.uniform(-CLOCK_DRIFT, CLOCK_DRIFT)) / FPS
         n = int(math.floor((seconds - phase) / period)) + 1
         t = phase + period * np.arange(n)
@@ -251,8 +259,8 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
     def true_ns(step: int) -> int:
         return start_ns + (step * 1_000_000_000) // PHYSICS_HZ
 
-    def jitter() -> int:
-        return int(np.clip(rng_noise.normal(0.0, JITTER_STD_NS), -JITTER_CLIP_NS, JITTER_CLIP_NS))
+    def jitter(std: int = JITTER_STD_NS, clip: int = JITTER_CLIP_NS) -> int:
+        return int(np.clip(rng_noise.normal(0.0, std), -clip, clip))
 
     def delay(rng_range: tuple[int, int]) -> int:
         return int(rng_noise.integers(rng_range[0], rng_range[1]))
@@ -352,7 +360,7 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
             t_ns = true_ns(step)
             if kind == 0:
                 t = n / CONTROL_HZ
-                hs = t_ns + jitter()
+                hs = t_ns + jitter(JOINT_JITTER_STD_NS, JOINT_JITTER_CLIP_NS)
                 effort = data.qfrc_actuator[pub_v]
                 q.put(
                     "/joint_states",
@@ -381,7 +389,7 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
                         cmd[f"{arm}_{j}"] = float(v)
                     data.ctrl[scene.actuator[f"{arm}_finger_joint"]] = grip
                     cmd[f"{arm}_finger_joint"] = cmd[f"{arm}_finger_joint2"] = float(grip)
-                hc = t_ns + jitter()
+                hc = t_ns + jitter(JOINT_JITTER_STD_NS, JOINT_JITTER_CLIP_NS)
                 q.put(
                     "/joint_commands",
                     "sensor_msgs/msg/JointState",

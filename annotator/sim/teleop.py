@@ -159,6 +159,7 @@ class ArmIK:
         self.data = mujoco.MjData(scene.model)
         self.q_adr = {a: [scene.qpos_adr[f"{a}_{j}"] for j in ARM_JOINTS] for a in ARMS}
         self.v_adr = {a: [scene.dof_adr[f"{a}_{j}"] for j in ARM_JOINTS] for a in ARMS}
+        self.v_cols = {a: np.array(self.v_adr[a]) for a in ARMS}
         jids = {
             a: [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, f"{a}_{j}") for j in ARM_JOINTS]
             for a in ARMS
@@ -190,19 +191,28 @@ class ArmIK:
         q0 = np.array(q, dtype=float)
         q = q0.copy()
         site = self.scene.tcp_site[arm]
+        cols = self.v_cols[arm]
+        damp = (IK_DAMPING**2) * np.eye(6)
         for _ in range(iters):
             self.data.qpos[self.q_adr[arm]] = q
             mj.mj_kinematics(self.model, self.data)
             mj.mj_comPos(self.model, self.data)
-            cur_p = self.data.site_xpos[site]
-            cur_r = self.data.site_xmat[site].reshape(3, 3)
-            err = np.concatenate([pos - cur_p, 0.5 * np.cross(cur_r.T, rot.T).sum(axis=0)])
+            cur = self.data.site_xmat[site].reshape(3, 3)
+            # orientation error 0.5 * sum_i cur[:, i] x rot[:, i] (small-angle axis-angle)
+            a, b = cur, rot
+            werr = 0.5 * np.array(
+                [
+                    (a[1] * b[2] - a[2] * b[1]).sum(),
+                    (a[2] * b[0] - a[0] * b[2]).sum(),
+                    (a[0] * b[1] - a[1] * b[0]).sum(),
+                ]
+            )
+            err = np.concatenate([pos - self.data.site_xpos[site], werr])
             mj.mj_jacSite(self.model, self.data, self.jacp, self.jacr, site)
-            jac = np.vstack([self.jacp[:, self.v_adr[arm]], self.jacr[:, self.v_adr[arm]]])
-            jjt = jac @ jac.T + (IK_DAMPING**2) * np.eye(6)
-            dq = jac.T @ np.linalg.solve(jjt, err)
-            pinv = jac.T @ np.linalg.solve(jjt, np.eye(6))
-            dq += (np.eye(7) - pinv @ jac) @ (IK_NULL_GAIN * (self.posture[arm] - q))
+            jac = np.vstack([self.jacp[:, cols], self.jacr[:, cols]])
+            # DLS with a null-space pull to the posture v: dq = v + J^T (J J^T + l^2 I)^-1 (err - J v)
+            v = IK_NULL_GAIN * (self.posture[arm] - q)
+            dq = v + jac.T @ np.linalg.solve(jac @ jac.T + damp, err - jac @ v)
             n = np.abs(dq).max()
             if n > max_step:
                 dq *= max_step / n

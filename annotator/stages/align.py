@@ -250,6 +250,10 @@ def frame_meta(table: pa.Table) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- the stage
+# A reference gap of more than this many periods (3 or more frames in a row missing) is a warning.
+REFERENCE_GAP_PERIODS = 3.5
+
+
 def _ms(ns: float) -> float:
     return round(float(ns) / 1e6, 3)
 
@@ -317,6 +321,13 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     period = al.median_period_ns(t)
     tol = int(round(cfg.align.camera_tolerance_ms * 1e6)) if cfg.align.camera_tolerance_ms > 0 else period // 2
     warnings += _clock_warnings(ref, clock)
+    # A long gap in the reference camera leaves those instants without rows at all: say so.
+    for i in np.flatnonzero(np.diff(t) > REFERENCE_GAP_PERIODS * period):
+        gap = int(t[i + 1] - t[i])
+        warnings.append(
+            f"{ref_spec.topic}: the reference camera has no frame for {_ms(gap)} ms after frame {int(i)} (about "
+            f"{round(gap / period) - 1} frames missing); those instants have no rows"
+        )
 
     columns: dict[str, Any] = {
         "frame_index": pa.array(np.arange(n, dtype=np.int64)),
@@ -339,8 +350,8 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
             m = al.match_nearest(t, st.sorted_ns, tol)
             if m.conflicts:
                 warnings.append(
-                    f"{spec.topic}: {m.conflicts} frames shared their nearest message with a closer frame; "
-                    f"{m.reassigned} took the neighbouring message, {m.conflicts - m.reassigned} unmatched"
+                    f"{spec.topic}: {m.conflicts} frames shared a nearest message; paired one to one "
+                    f"({m.reassigned} with a message other than their nearest)"
                 )
         ok = m.valid
         safe = np.where(ok, m.index, 0)

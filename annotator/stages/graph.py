@@ -9,6 +9,11 @@ end-effector nodes, camera poses: ``/tf_static`` mount composed with FK), then p
 ``[graph] camera``: detect (``[graph] detector``), place each detection in 3D from the depth image by
 ``[graph] depth`` (``perception.backprojection``), transform to the base frame, connect (chain edges,
 end effector to every object). Invalid depth or a missing joint state keeps the node, flagged.
+
+Two episode-level rules of the default ``centroid`` mode (documented in pipelines/README.md, [graph]):
+an object between the fingers of a gripper and touching its TCP is *held* and placed at the end
+effector (``held_by``; the hand hides most of it), and a resting object seen partly hidden keeps the
+estimate of its latest clear view when its visible points have not moved (``keep_through_occlusion``).
 """
 
 from __future__ import annotations
@@ -80,6 +85,8 @@ class EpisodeInputs:
     camera_missing: dict[str, str]
     metadata: dict[str, Any]
     ingest_dir: Path
+    # T_base_link (F, 4, 4) of every link FK was evaluated for (nodes, camera mounts, fingers).
+    link_T: dict[str, np.ndarray]
 
     def rows(self, camera: str, kind: str) -> np.ndarray:
         """Ingest row per frame of stream ``<camera>.<kind>`` (-1 where unmatched or not configured)."""
@@ -111,7 +118,7 @@ def _intrinsics(cfg: PipelineConfig, infos: dict[str, Any], cam: str, where: Pat
 
 
 def load_episode(episode: str, cfg: PipelineConfig, work: Workdir) -> EpisodeInputs:
-    from annotator.kinematics import RobotModel, camera_poses, resolve_mount
+    from annotator.kinematics import RobotModel, resolve_mount
     from annotator.stages.align import FRAMES_FILE, read_frames
 
     align_dir = work.require(episode, "align")
@@ -129,33 +136,49 @@ def load_episode(episode: str, cfg: PipelineConfig, work: Workdir) -> EpisodeInp
 
     model = RobotModel.from_config(cfg.robot)
     layout = model.graph_layout()
-    robot = model.positions(q_safe, layout.links) if n else np.zeros((0, len(layout.links), 3))
-    robot[~state_valid] = np.nan
-
     info_path = ingest_dir / "camera_info.json"
-    infos = read_json(info_path) if info_path.is_file() else {}
     tf_path = ingest_dir / "tf_static.json"
     tf_static = read_json(tf_path) if tf_path.is_file() else []
-    K: dict[str, np.ndarray] = {}
-    sizes: dict[str, tuple[int, int]] = {}
-    camera_T: dict[str, np.ndarray] = {}
+    mounts: dict[str, Any] = {}
     missing: dict[str, str] = {}
     for cam, c in cfg.cameras.items():
         try:
-            K[cam], sizes[cam] = _intrinsics(cfg, infos, cam, info_path)
-            mount = resolve_mount(model, tf_static, c.frame, str(tf_path))
-            T = camera_poses(model, mount, q_safe) if n else np.zeros((0, 4, 4))
-            if not model.is_static(mount.link):
-                T[~state_valid] = np.nan
-            camera_T[cam] = T
+            mounts[cam] = resolve_mount(model, tf_static, c.frame, str(tf_path))
         except GeometryError as err:
             if cam == cfg.graph.camera:
                 raise
             missing[cam] = str(err)
+    fingers = [link for ee in cfg.robot.end_effectors for link in model.gripper(ee).finger_links]
+    # Every link the stage needs, for every frame, in one batched FK call.
+    links = list(dict.fromkeys([*layout.links, *(m.link for m in mounts.values()), *fingers]))
+    T_links = model.link_poses(q_safe, links) if n else np.zeros((0, len(links), 4, 4))
+    link_T = {link: T_links[:, i] for i, link in enumerate(links)}
+    robot = np.stack([link_T[link][:, :3, 3] for link in layout.links], axis=1) if n else \
+        np.zeros((0, len(layout.links), 3))
+    robot[~state_valid] = np.nan
+
+    infos = read_json(info_path) if info_path.is_file() else {}
+    K: dict[str, np.ndarray] = {}
+    sizes: dict[str, tuple[int, int]] = {}
+    camera_T: dict[str, np.ndarray] = {}
+    for cam in cfg.cameras:
+        try:
+            K[cam], sizes[cam] = _intrinsics(cfg, infos, cam, info_path)
+        except GeometryError as err:
+            if cam == cfg.graph.camera:
+                raise
+            missing[cam] = str(err)
+            continue
+        if cam in mounts:
+            mount = mounts[cam]
+            T = link_T[mount.link] @ mount.T_link_frame
+            if not model.is_static(mount.link):
+                T[~state_valid] = np.nan
+            camera_T[cam] = T
     meta_path = ingest_dir / "metadata.json"
     metadata = read_json(meta_path) if meta_path.is_file() else {}
     return EpisodeInputs(episode, frames, frame_index, stamp_ns, q, state_valid, model, layout, robot, K, sizes,
-                         camera_T, missing, metadata, ingest_dir)
+                         camera_T, missing, metadata, ingest_dir, link_T)
 
 
 # ----------------------------------------------------------------------------- per-frame images
@@ -240,7 +263,8 @@ def build_graphs(inp: EpisodeInputs, cfg: PipelineConfig, detector: Any) -> tupl
                                                    "node_types", "node_labels", "node_valid", "node_reason",
                                                    "edge_index", "detections", "camera_poses")}
     stats = {"frames": len(inp.frame_index), "frames_without_image": 0, "frames_without_state": 0,
-             "detections": 0, "invalid_detections": 0, "held_detections": 0, "object_nodes_per_frame_max": 0}
+             "detections": 0, "invalid_detections": 0, "held_detections": 0, "object_nodes_per_frame_max": 0,
+             "frames_with_depth": 0, "frames_zero_depth": 0}
     classes = set(g.classes)
     cam_names = [c for c in cfg.cameras if c in inp.camera_T]
     grippers = gripper_states(inp, cfg)
@@ -248,6 +272,9 @@ def build_graphs(inp: EpisodeInputs, cfg: PipelineConfig, detector: Any) -> tupl
     for f in range(len(inp.frame_index)):
         imgs = images(f)
         image_ok = imgs.depth is not None and (not need_seg or imgs.segmentation is not None)
+        if imgs.depth is not None:  # an all-zero depth image: its nodes are flagged; all of them: an error (run)
+            stats["frames_with_depth"] += 1
+            stats["frames_zero_depth"] += int(not np.any(imgs.depth > 0))
         dets = []
         if image_ok:
             dets = detector.detect(DetectorInput(inp.episode, cam, int(inp.frame_index[f]), imgs.stamp_ns,
@@ -292,8 +319,10 @@ def build_graphs(inp: EpisodeInputs, cfg: PipelineConfig, detector: Any) -> tupl
                              "point_base": [float(v) for v in p_base], "valid": ok, "reason": why, "node": node,
                              "method": method})
             if method == "centroid" and est.points is not None and ok:
-                views.append(_View(f, len(det_rows) - 1, node, d.label, p_base, _subsample(pts, VIEW_POINTS),
-                                   est.occluded, VIEW_TOL_M + 0.5 * est.depth_m / K[0, 0]))
+                clean = est.occluded <= OCCLUDED_MAX
+                cloud = _voxel_means(pts, VIEW_VOXEL_M) if clean else _subsample(pts, VIEW_POINTS)
+                views.append(_View(f, len(det_rows) - 1, node, d.label, p_base, cloud, est.occluded,
+                                   VIEW_TOL_M + 0.5 * est.depth_m / K[0, 0]))
             stats["detections"] += 1
             stats["invalid_detections"] += int(not ok)
         edges = [list(e) for e in lay.edges]
@@ -320,7 +349,10 @@ OCCLUDED_MAX = 0.05
 # An occluded view whose visible points lie within this (plus half a pixel's footprint) of a
 # reference's points shows an object that has not moved.
 VIEW_TOL_M = 0.005
+# Occluded views are compared by at most this many of their points; references are kept as the means
+# of their points in cubes of this size (the tolerance grows by its half diagonal).
 VIEW_POINTS = 400
+VIEW_VOXEL_M = 0.004
 
 
 @dataclass(frozen=True)
@@ -342,6 +374,17 @@ def _subsample(points: np.ndarray | None, n: int) -> np.ndarray:
     return points[::step]
 
 
+def _voxel_means(points: np.ndarray | None, size: float) -> np.ndarray:
+    """The mean point of each occupied cube of side ``size`` (a deterministic, even thinning)."""
+    if points is None or len(points) == 0:
+        return np.zeros((0, 3))
+    keys = np.floor(points / size).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.ravel(), points)
+    return sums / counts[:, None]
+
+
 def keep_through_occlusion(views: list[_View], cols: dict[str, list[Any]]) -> int:
     """Objects at rest seen partly hidden keep the estimate of their latest unhidden view.
 
@@ -350,8 +393,11 @@ def keep_through_occlusion(views: list[_View], cols: dict[str, list[Any]]) -> in
     view of the same label (the object has not moved, only lost pixels), that view's estimate stands.
     Runs forward, then backward (an object hidden from the start takes its first clear view).
     """
+    from scipy.spatial import cKDTree
+
     changed = 0
     done: set[tuple[int, int]] = set()
+    trees: dict[int, Any] = {}
     for order in (views, views[::-1]):
         ref: dict[str, _View] = {}
         for v in order:
@@ -361,8 +407,10 @@ def keep_through_occlusion(views: list[_View], cols: dict[str, list[Any]]) -> in
             r = ref.get(v.label)
             if r is None or (v.frame, v.det) in done or len(v.cloud) == 0:
                 continue
-            d = np.sqrt(((v.cloud[:, None, :] - r.cloud[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
-            if float(np.percentile(d, 90)) > max(v.tol, r.tol):
+            if id(r) not in trees:
+                trees[id(r)] = cKDTree(r.cloud)
+            d, _ = trees[id(r)].query(v.cloud)
+            if float(np.percentile(d, 90)) > max(v.tol, r.tol) + 0.87 * VIEW_VOXEL_M:
                 continue
             pos = [float(x) for x in r.position]
             cols["node_positions"][v.frame][v.node] = pos
@@ -374,17 +422,14 @@ def keep_through_occlusion(views: list[_View], cols: dict[str, list[Any]]) -> in
     return changed
 
 
-# A gripper is closing (may hold something) once a finger joint is this fraction of its range below open.
-CLOSING_FRACTION = 0.05
 # Slack (m) on the finger opening when testing that an object lies between the fingers.
 FINGER_SLACK_M = 0.01
 
 
 @dataclass(frozen=True)
 class GripperStates:
-    """Per frame and end effector: is the gripper closing, its TCP, closing axis and finger opening."""
+    """Per frame and end effector: its TCP, closing axis, finger opening and approach direction."""
 
-    closing: np.ndarray  # (F, E) bool
     tcp: np.ndarray  # (F, E, 3)
     axis: np.ndarray  # (F, E, 3) unit vector between the two finger links
     opening: np.ndarray  # (F, E) distance between the finger links (m)
@@ -394,25 +439,17 @@ class GripperStates:
 def gripper_states(inp: EpisodeInputs, cfg: PipelineConfig) -> GripperStates:
     n = len(inp.frame_index)
     ees = list(cfg.robot.end_effectors)
-    closing = np.zeros((n, len(ees)), dtype=bool)
     axis = np.full((n, len(ees), 3), np.nan)
     opening = np.full((n, len(ees)), np.nan)
     tcp = inp.robot_positions[:, list(inp.layout.end_effector_nodes)]
-    q = np.where(inp.state_valid[:, None], inp.q, 0.0)
-    col = {j: i for i, j in enumerate(cfg.robot.joints)}
     for e, ee in enumerate(ees):
         g = inp.model.gripper(ee)
         if not g.joints or len(g.finger_links) != 2 or n == 0:
             continue
-        for j, (lo, hi) in zip(g.joints, g.limits, strict=True):
-            if hi > lo:
-                closing[:, e] |= q[:, col[j]] < hi - CLOSING_FRACTION * (hi - lo)
-        fingers = inp.model.positions(q, g.finger_links)
-        d = fingers[:, 1] - fingers[:, 0]
+        d = inp.link_T[g.finger_links[1]][:, :3, 3] - inp.link_T[g.finger_links[0]][:, :3, 3]
         opening[:, e] = np.linalg.norm(d, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             axis[:, e] = d / opening[:, e, None]
-    closing &= inp.state_valid[:, None]
     approach = np.full_like(axis, np.nan)
     for e, node in enumerate(inp.layout.end_effector_nodes):
         if node > 0 and inp.layout.types[node - 1] == "joint":
@@ -420,7 +457,7 @@ def gripper_states(inp: EpisodeInputs, cfg: PipelineConfig) -> GripperStates:
             a -= np.einsum("fi,fi->f", a, np.nan_to_num(axis[:, e]))[:, None] * np.nan_to_num(axis[:, e])
             with np.errstate(invalid="ignore", divide="ignore"):
                 approach[:, e] = a / np.linalg.norm(a, axis=1, keepdims=True)
-    return GripperStates(closing, tcp, axis, opening, approach)
+    return GripperStates(tcp, axis, opening, approach)
 
 
 def held_by(points_base: np.ndarray | None, grippers: GripperStates, f: int, radius: float) -> int | None:
@@ -428,21 +465,23 @@ def held_by(points_base: np.ndarray | None, grippers: GripperStates, f: int, rad
 
     A held object is mostly hidden by the hand, so its visible points say little about its centre;
     the closed fingers do: the object lies between them, centred on the TCP. An object is held by a
-    *closing* gripper when its visible points come within ``radius`` of the TCP and lie between the
-    fingers (90% of them within half the finger opening + ``FINGER_SLACK_M`` along the closing axis),
-    which excludes a large support (table, plate) under the fingers.
+    gripper when its visible points come within ``radius`` of the TCP, lie between the fingers (90% of
+    them within half the finger opening + ``FINGER_SLACK_M`` along the closing axis: a large support
+    such as the table or a plate under the fingers is not) and surround the TCP along the approach
+    direction (an object still below the fingertips is not held yet).
     """
     if points_base is None or radius <= 0 or len(points_base) == 0:
         return None
     best, best_d = None, np.inf
-    for e in range(grippers.closing.shape[1]):
+    for e in range(grippers.tcp.shape[1]):
         if not (np.isfinite(grippers.axis[f, e]).all() and np.isfinite(grippers.approach[f, e]).all()):
             continue
         rel = points_base - grippers.tcp[f, e]
         d = float(np.min(np.linalg.norm(rel, axis=1)))
         across = np.abs(rel @ grippers.axis[f, e])
         along = rel @ grippers.approach[f, e]
-        between = float(np.percentile(across, 90)) <= grippers.opening[f, e] / 2 + FINGER_SLACK_M
+        between = float(np.partition(across, int(0.9 * (len(across) - 1)))[int(0.9 * (len(across) - 1))]) \
+            <= grippers.opening[f, e] / 2 + FINGER_SLACK_M
         around = float(along.min()) - FINGER_SLACK_M <= 0.0 <= float(along.max()) + FINGER_SLACK_M
         if d <= radius and between and around and d < best_d:
             best, best_d = e, d
@@ -459,6 +498,13 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     inp = load_episode(episode, cfg, work)
     detector = make_detector(cfg, inp.metadata, episode, str(inp.ingest_dir / "metadata.json"))
     cols, stats = build_graphs(inp, cfg, detector)
+    if stats["frames_with_depth"] and stats["frames_zero_depth"] == stats["frames_with_depth"]:
+        cam = cfg.graph.camera
+        raise GeometryError(
+            f"{inp.ingest_dir / 'streams' / f'{cam}.depth.parquet'}: every depth image of camera '{cam}' (topic "
+            f"{cfg.cameras[cam].depth}) is all zero (no return); check the depth topic and [cameras.{cam}] "
+            f"depth_scale, or re-record"
+        )
     meta = {"camera": cfg.graph.camera, "detector": cfg.graph.detector, "depth_mode": cfg.graph.depth,
             "base_frame": cfg.robot.base_frame, "robot_nodes": len(inp.layout.links),
             "end_effectors": list(cfg.robot.end_effectors), "classes": list(cfg.graph.classes)}

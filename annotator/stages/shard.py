@@ -311,11 +311,11 @@ def plan_cameras(work: Workdir, cfg: PipelineConfig, episodes: list[str]) -> lis
             raise WorkdirError(f"camera '{name}' has no images in any episode; check [cameras.{name}] rgb")
         enc, w, h = seen["rgb"]
         rgb_encoding = enc if enc in PASSTHROUGH_RGB else "jpeg"
-        d = seen.get("depth")
+        dk = seen.get("depth")
         plans.append(CameraPlan(
-            name=name, rgb_stream=f"{name}.rgb", depth_stream=f"{name}.depth" if d else "",
+            name=name, rgb_stream=f"{name}.rgb", depth_stream=f"{name}.depth" if dk else "",
             rgb_encoding="jpeg" if rgb_encoding == "jpg" else rgb_encoding, width=int(w), height=int(h),
-            depth_encoding=d[0] if d else "", depth_shape=(int(d[1]), int(d[2])) if d else None,
+            depth_encoding=dk[0] if dk else "", depth_shape=(int(dk[1]), int(dk[2])) if dk else None,
             depth_scale=cfg.cameras[name].depth_scale,
         ))
     return plans
@@ -374,6 +374,16 @@ def _col(table: pa.Table, name: str, where: Path) -> pa.ChunkedArray:
     return table.column(name)
 
 
+def _matrix(col: pa.ChunkedArray, width: int) -> np.ndarray:
+    """A list<float64> column as [rows, width] float64 (null rows or wrong lengths become NaN rows)."""
+    arr = col.combine_chunks()
+    lengths = pc.fill_null(pc.list_value_length(arr), -1).to_numpy()
+    if arr.null_count == 0 and np.all(lengths == width):
+        return np.asarray(pc.list_flatten(arr).to_numpy(zero_copy_only=False), np.float64).reshape(len(arr), width)
+    return np.asarray([v if v is not None and len(v) == width else [np.nan] * width for v in arr.to_pylist()],
+                      dtype=np.float64).reshape(len(arr), width)
+
+
 def _forward_fill(values: np.ndarray, valid: np.ndarray, initial: np.ndarray) -> np.ndarray:
     idx = np.where(valid, np.arange(len(valid)), -1)
     idx = np.maximum.accumulate(idx)
@@ -405,25 +415,29 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
     cot_path = work.require(ep, "cot") / "cot.parquet"
     fschema = pq.read_schema(frames_path)
     wanted = ["frame_index", "stamp_ns", "state", "state.valid", "command", "command.valid"]
-    wanted += [f"{c.rgb_stream}.row" for c in cameras] + [f"{c.depth_stream}.row" for c in cameras if c.depth_stream]
+    for c in cameras:
+        for st in (c.rgb_stream, c.depth_stream):
+            if st:
+                wanted += [f"{st}.row", f"{st}.valid"]
     frames = pq.read_table(frames_path, columns=[c for c in wanted if c in fschema.names])
     graph = pq.read_table(graph_path)
     cot = pq.read_table(cot_path, columns=["frame_index", "text", "json"])
 
     frame_index = _col(frames, "frame_index", frames_path).to_numpy().astype(np.int64)
     stamp = _col(frames, "stamp_ns", frames_path).to_numpy().astype(np.int64)
-    state = np.asarray(_col(frames, "state", frames_path).to_pylist(), dtype=np.float64)
+    state_col = _col(frames, "state", frames_path)
+    widths = set(pc.list_value_length(state_col.combine_chunks()).drop_null().to_pylist())
+    if widths - {len(cfg.robot.joints)}:
+        raise SchemaError(f"{frames_path}: column 'state' has {sorted(widths)[-1]} joints, [robot] joints lists "
+                          f"{len(cfg.robot.joints)}; rerun 'annotate align --work {work.root} --force'")
+    state = _matrix(state_col, len(cfg.robot.joints))
     state_valid = _col(frames, "state.valid", frames_path).to_numpy(zero_copy_only=False).astype(bool)
     n_frames = len(frame_index)
     rec.frames_total = n_frames
     if n_frames == 0:
         raise WorkdirError(f"{frames_path}: no frames in episode '{ep}'; check the align report")
-    if state.ndim != 2 or state.shape[1] != len(cfg.robot.joints):
-        raise SchemaError(f"{frames_path}: column 'state' has {state.shape[-1] if state.ndim == 2 else '?'} joints, "
-                          f"[robot] joints lists {len(cfg.robot.joints)}; rerun 'annotate align --force'")
     if cfg.streams.joint_command and "command" in frames.schema.names:
-        cmd = np.asarray([v if v is not None else [np.nan] * state.shape[1] for v in frames.column("command").to_pylist()],
-                         dtype=np.float64)
+        cmd = _matrix(frames.column("command"), state.shape[1])
         cmd_valid = _col(frames, "command.valid", frames_path).to_numpy(zero_copy_only=False).astype(bool)
     else:  # no command stream: the action is the next measured state
         cmd, cmd_valid = state, state_valid
@@ -464,12 +478,12 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
 
     fetchers: dict[str, RowFetcher] = {}
     for c in cameras:
-        cols = ["encoding", "width", "height", "step", "data"]
-        fetchers[c.rgb_stream] = RowFetcher(_stream_path(work, ep, c.rgb_stream), cols)
+        fetch_cols = ["encoding", "width", "height", "step", "data"]
+        fetchers[c.rgb_stream] = RowFetcher(_stream_path(work, ep, c.rgb_stream), fetch_cols)
         if c.depth_stream:
             dpath = _stream_path(work, ep, c.depth_stream)
             if dpath.is_file():
-                fetchers[c.depth_stream] = RowFetcher(dpath, cols)
+                fetchers[c.depth_stream] = RowFetcher(dpath, fetch_cols)
 
     step = max(1, cfg.shard.row_group_rows)
     for lo in range(0, len(positions), step):
@@ -522,10 +536,17 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
 
 
 def _rows(frames: pa.Table, column: str, sl: np.ndarray) -> np.ndarray:
+    """Ingest rows of the frames ``sl`` for ``<stream>.row``; -1 where align paired nothing (or flagged
+    the pairing invalid): such an image is null in the shard, never a far frame."""
     if column not in frames.schema.names:
         return np.full(len(sl), -1, dtype=np.int64)
     arr = frames.column(column).take(pa.array(sl))
-    return np.asarray(pc.fill_null(arr, -1).to_numpy(), dtype=np.int64)
+    rows = np.array(pc.fill_null(arr, -1).to_numpy(), dtype=np.int64)
+    valid_col = column[: -len(".row")] + ".valid"
+    if valid_col in frames.schema.names:
+        valid = pc.fill_null(frames.column(valid_col).take(pa.array(sl)), False).to_numpy(zero_copy_only=False)
+        rows[~np.asarray(valid, dtype=bool)] = -1
+    return rows
 
 
 def _images(fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan) -> pa.Array:
@@ -553,8 +574,8 @@ def _encode_raw_rgb(cv2: Any, r: dict[str, Any], where: Path) -> bytes:
     ch = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}.get(enc)
     if ch is None:
         raise SchemaError(f"{where}: image encoding '{r['encoding']}' is not supported (jpeg, png, rgb8, bgr8, mono8)")
-    img = np.frombuffer(r["data"], dtype=np.uint8, count=h * (step or w * ch)).reshape(h, step or w * ch)
-    img = img[:, : w * ch].reshape(h, w, ch)
+    flat = np.frombuffer(r["data"], dtype=np.uint8, count=h * (step or w * ch)).reshape(h, step or w * ch)
+    img = flat[:, : w * ch].reshape(h, w, ch)
     if enc in ("rgb8", "rgba8"):
         img = img[..., 2::-1] if ch >= 3 else img
     ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., :3] if ch >= 3 else img),

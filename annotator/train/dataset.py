@@ -54,7 +54,8 @@ class Normalizer:
 
     @classmethod
     def from_dict(cls, d: dict[str, list[float]]) -> Normalizer:
-        return cls(*(np.asarray(d[k], np.float32) for k in ("state_mean", "state_std", "action_mean", "action_std")))
+        a = {k: np.asarray(d[k], np.float32) for k in ("state_mean", "state_std", "action_mean", "action_std")}
+        return cls(a["state_mean"], a["state_std"], a["action_mean"], a["action_std"])
 
     def state(self, x: np.ndarray) -> np.ndarray:
         return ((x - self.state_mean) / np.maximum(self.state_std, self.eps)).astype(np.float32)

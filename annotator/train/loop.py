@@ -46,6 +46,9 @@ class TrainOptions:
     max_cot_tokens: int = 160
     shuffle_buffer: int = 256
     split: str = "train"
+    # torch intra-op threads while training (restored afterwards): this model is so small that one
+    # thread is fastest, and on a loaded machine more threads make each step several times slower.
+    threads: int = 1
 
     def check(self) -> None:
         if self.steps < 1:
@@ -83,6 +86,17 @@ def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
 def train_model(opts: TrainOptions) -> TrainResult:
     """Train for ``opts.steps`` steps and write the checkpoint and the loss log into ``opts.out``."""
     opts.check()
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(max(1, opts.threads))
+    try:
+        return _train(opts)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _train(opts: TrainOptions) -> TrainResult:
     import torch
     from torch.utils.data import DataLoader
     from tqdm import tqdm

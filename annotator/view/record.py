@@ -8,7 +8,7 @@ world/robot/tf_static, world/robot/joints/<joint>   its fixed and moving joint t
 world/cameras/<cam>                     Transform3D T_base_cam per frame
 world/cameras/<cam>/image               Pinhole (intrinsics), rgb (EncodedImage), depth (DepthImage),
                                         detections, future_boxes (Boxes2D, graph camera)
-world/graph/{robot_nodes,object_nodes,invalid_nodes,kinematic_edges,object_edges}
+world/graph/{robot_nodes,object_nodes,invalid_nodes,invalid_rays,kinematic_edges,object_edges}
 world/future/{objects_imagined,objects_actual,end_effectors_imagined,end_effectors_actual,offsets}
 world/truth/objects                     Boxes3D: the simulator's true object poses (sim logs only)
 timeseries/joints/<joint>/{state,command,frame_state,frame_command,imagined}
@@ -212,6 +212,20 @@ def split_nodes(graph: GraphFrame) -> dict[str, np.ndarray]:
     }
 
 
+PointPart = tuple[np.ndarray, list[str], np.ndarray, np.ndarray]
+
+
+def _part(
+    points: list[np.ndarray], labels: list[str], color: tuple[int, int, int], radius: float
+) -> PointPart:
+    return (
+        np.asarray(points, dtype=np.float64).reshape(-1, 3),
+        labels,
+        np.tile(color, (len(points), 1)),
+        np.full(len(points), radius),
+    )
+
+
 def _points_columns(
     parts: list[tuple[np.ndarray, list[str], np.ndarray, np.ndarray]],
 ) -> tuple[Any, list[int]]:
@@ -228,57 +242,100 @@ def _points_columns(
     return cols, lengths
 
 
+def split_edges(graph: GraphFrame) -> dict[str, np.ndarray]:
+    """The edges [k, 2] between robot nodes and those touching an object node (both ends finite)."""
+    n = len(graph.types)
+    e = graph.edges.reshape(-1, 2).astype(np.int64)
+    e = e[np.all((e >= 0) & (e < n), axis=1)]
+    types = np.asarray(graph.types, dtype=object)
+    finite = np.all(np.isfinite(graph.positions), axis=1)
+    e = e[finite[e[:, 0]] & finite[e[:, 1]]]
+    touches = (types[e[:, 0]] == "object") | (types[e[:, 1]] == "object")
+    return {"kinematic_edges": e[~touches], "object_edges": e[touches]}
+
+
+INVALID_RAY_M = 2.0  # length of the ray drawn for an object node without a position
+
+
+def invalid_rays(
+    graph: GraphFrame, K: np.ndarray, T_base_cam: np.ndarray
+) -> tuple[list[np.ndarray], list[str]]:
+    """For each invalid object node with no position: the camera ray through its box centre (base
+    frame, ``INVALID_RAY_M`` long), labelled with the reason, so the viewer shows where it was seen."""
+    if not np.all(np.isfinite(T_base_cam)):
+        return [], []
+    rays, labels = [], []
+    Kinv = np.linalg.inv(K)
+    for det in graph.detections:
+        i, box = det.get("node"), det.get("bbox")
+        if not isinstance(i, int) or not (0 <= i < len(graph.types)) or box is None or len(box) != 4:
+            continue
+        if graph.valid[i] or np.all(np.isfinite(graph.positions[i])):
+            continue
+        d = T_base_cam[:3, :3] @ (Kinv @ np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2, 1.0]))
+        origin = T_base_cam[:3, 3]
+        rays.append(np.stack([origin, origin + INVALID_RAY_M * d / np.linalg.norm(d)]))
+        labels.append(f"{graph.labels[i]} ✗ {graph.reasons[i] or det.get('reason') or 'invalid'}")
+    return rays, labels
+
+
 def log_graph(rec: rr.RecordingStream, ep: EpisodeView) -> None:
-    """Nodes as 3D points in two colours (invalid ones marked), edges as 3D lines, as stored."""
+    """Nodes as 3D points in two colours (invalid ones marked), edges as 3D lines, as stored; an
+    invalid object node without a position as a red ray through its detection box."""
     import rerun as rr
 
     g = ep.graph
     if g is None or not g.graphs:
         return
     times = time_columns(ep, g.frames)
-    for name in ("robot_nodes", "object_nodes", "invalid_nodes"):
-        parts = []
-        for graph in g.graphs:
-            idx = split_nodes(graph)[name]
-            if name == "invalid_nodes":
-                labels = [f"{graph.labels[i]} ✗ {graph.reasons[i] or 'invalid'}" for i in idx]
-                colors = np.tile(INVALID_COLOR, (idx.size, 1))
-                radii = np.full(idx.size, 0.03)
-            else:
-                labels = [graph.labels[i] for i in idx]
-                base = ROBOT_COLOR if name == "robot_nodes" else OBJECT_COLOR
-                colors = np.array([base if graph.valid[i] else INVALID_COLOR for i in idx]).reshape(-1, 3)
-                radii = np.array(
-                    [
-                        0.02 if graph.types[i] == "end_effector" else 0.012 if name == "robot_nodes" else 0.02
-                        for i in idx
-                    ]
-                )
-            parts.append((graph.positions[idx], labels, colors, radii))
-        cols, lengths = _points_columns(parts)
+    parts: dict[str, list[PointPart]] = {"robot_nodes": [], "object_nodes": [], "invalid_nodes": []}
+    strips: dict[str, list[np.ndarray]] = {"kinematic_edges": [], "object_edges": []}
+    cam = ep.camera(ep.graph_camera)
+    rays: list[list[np.ndarray]] = []
+    ray_labels: list[str] = []
+    for frame, graph in zip(g.frames, g.graphs, strict=True):
+        nodes = split_nodes(graph)
+        is_ee = np.asarray(graph.types, dtype=object) == "end_effector"
+        for name, base, radius in (("robot_nodes", ROBOT_COLOR, 0.012), ("object_nodes", OBJECT_COLOR, 0.02)):
+            idx = nodes[name]
+            colors = np.where(graph.valid[idx, None], np.array(base), np.array(INVALID_COLOR))
+            radii = np.where(is_ee[idx], 0.02, radius)
+            parts[name].append((graph.positions[idx], [graph.labels[i] for i in idx], colors, radii))
+        idx = nodes["invalid_nodes"]
+        labels = [f"{graph.labels[i]} ✗ {graph.reasons[i] or 'invalid'}" for i in idx]
+        parts["invalid_nodes"].append(_part(list(graph.positions[idx]), labels, INVALID_COLOR, 0.03))
+        for name, e in split_edges(graph).items():
+            strips[name].append(graph.positions[e])  # [k, 2, 3]
+        if cam is not None and cam.T_base_cam is not None:
+            r, lab = invalid_rays(graph, cam.K, cam.T_base_cam[frame])
+            rays.append(r)
+            ray_labels += lab
+    for name, plist in parts.items():
+        cols, lengths = _points_columns(plist)
         rr.send_columns(f"world/graph/{name}", indexes=times, columns=cols.partition(lengths), recording=rec)
     for name, color in (("kinematic_edges", KINEMATIC_EDGE_COLOR), ("object_edges", OBJECT_EDGE_COLOR)):
-        strips, lengths = [], []
-        for graph in g.graphs:
-            n = 0
-            for a, b in graph.edges:
-                if not (0 <= a < len(graph.types) and 0 <= b < len(graph.types)):
-                    continue
-                is_obj = "object" in (graph.types[a], graph.types[b])
-                if is_obj != (name == "object_edges"):
-                    continue
-                seg = graph.positions[[a, b]]
-                if not np.all(np.isfinite(seg)):
-                    continue
-                strips.append(seg)
-                n += 1
-            lengths.append(n)
+        lengths = [len(s) for s in strips[name]]
+        total = sum(lengths)
         cols = rr.LineStrips3D.columns(
-            strips=np.asarray(strips, dtype=np.float32).reshape(-1, 2, 3),
-            colors=np.tile(color, (len(strips), 1)).astype(np.uint8),
-            radii=np.full(len(strips), 0.004, dtype=np.float32),
+            strips=np.concatenate(strips[name]).astype(np.float32).reshape(-1, 2, 3),
+            colors=np.tile(color, (total, 1)).astype(np.uint8),
+            radii=np.full(total, 0.004, dtype=np.float32),
         )
         rr.send_columns(f"world/graph/{name}", indexes=times, columns=cols.partition(lengths), recording=rec)
+    if ray_labels:
+        flat = [r for frame_rays in rays for r in frame_rays]
+        cols = rr.LineStrips3D.columns(
+            strips=np.asarray(flat, dtype=np.float32).reshape(-1, 2, 3),
+            labels=ray_labels,
+            colors=np.tile(INVALID_COLOR, (len(flat), 1)).astype(np.uint8),
+            radii=np.full(len(flat), 0.003, dtype=np.float32),
+        )
+        rr.send_columns(
+            "world/graph/invalid_rays",
+            indexes=time_columns(ep, g.frames[: len(rays)]),
+            columns=cols.partition([len(r) for r in rays]),
+            recording=rec,
+        )
 
 
 # ------------------------------------------------------------------------------ CoT future
@@ -353,20 +410,6 @@ def _actual_at(graph: GraphFrame | None, types: tuple[str, ...], label: str) -> 
         if ty in types and lab == label and graph.valid[i] and np.all(np.isfinite(graph.positions[i])):
             return graph.positions[i]
     return None
-
-
-PointPart = tuple[np.ndarray, list[str], np.ndarray, np.ndarray]
-
-
-def _part(
-    points: list[np.ndarray], labels: list[str], color: tuple[int, int, int], radius: float
-) -> PointPart:
-    return (
-        np.asarray(points, dtype=np.float64).reshape(-1, 3),
-        labels,
-        np.tile(color, (len(points), 1)),
-        np.full(len(points), radius),
-    )
 
 
 def log_future(rec: rr.RecordingStream, ep: EpisodeView) -> None:

@@ -257,7 +257,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
             rows[f"{ref}.rgb"] = np.arange(n)  # the reference defines the frames
     else:
         ref_t = _read(streams / f"{ref}.rgb.parquet", [clock])
-        stamp_ns = np.asarray(ref_t.column(clock).to_numpy(), dtype=np.int64)
+        stamp_ns = np.sort(np.asarray(ref_t.column(clock).to_numpy(), dtype=np.int64))  # log order -> stamps
         frame_index = np.arange(stamp_ns.shape[0], dtype=np.int64)
         for cam in cfg.cameras:
             for kind in ("rgb", "depth"):
@@ -265,8 +265,9 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
                 if not path.is_file():
                     continue
                 st = np.asarray(_read(path, [clock]).column(clock).to_numpy(), dtype=np.int64)
-                near = _nearest(st, stamp_ns)
-                rows[f"{cam}.{kind}"] = near
+                order = np.argsort(st, kind="stable")
+                near = _nearest(st[order], stamp_ns)
+                rows[f"{cam}.{kind}"] = order[near] if st.size else near
 
     # ---------------------------------------------------------------- graph
     graph = None

@@ -24,7 +24,7 @@ def screenshot(rrd: Path, png: Path, size: str = "1600x1000") -> None:
     rerun = ROOT / ".venv" / "bin" / "rerun"
     # the pointer parked on the empty top bar, so no hover tooltip lands in the picture
     # (egui only learns the pointer from motion events once its window exists: keep nudging it)
-    nudge = "(for i in $(seq 60); do sleep 2; xdotool mousemove 1100 12 mousemove 1101 12; done) &"
+    nudge = "(while kill -0 $$ 2>/dev/null; do sleep 2; xdotool mousemove 1100 12 mousemove 1101 12; done) &"
     viewer = f"{nudge} exec {rerun} {rrd} --bind 127.0.0.1 --window-size {size} --screenshot-to {png}"
     cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {size}x24", "sh", "-c", viewer]
     env = {**os.environ, "XDG_RUNTIME_DIR": tempfile.mkdtemp(prefix="xdg_")}
@@ -52,6 +52,7 @@ def main() -> None:
     ap.add_argument("--episode", default=None)
     args = ap.parse_args()
 
+    import numpy as np
     import rerun.blueprint as rrb
 
     from annotator.view import ViewOptions, load_episode, open_recording
@@ -71,9 +72,18 @@ def main() -> None:
 
     mid = int(ep.frame_index[ep.num_frames // 2])
     eye = scene_eye(ep)
+    if eye is not None:  # closer and more from above than the overview's eye
+        target = np.asarray(eye[1])
+        eye = ((target + (np.asarray(eye[0]) - target) * np.array([0.75, 0.55, 1.1])).tolist(), eye[1])
     scene = rrb.Spatial3DView(
         origin="world",
-        contents=["$origin/**", "- $origin/*/collision_geometries/**", "- $origin/truth/**"],
+        contents=[
+            "$origin/**",
+            "- $origin/*/collision_geometries/**",
+            "- $origin/truth/**",
+            *[f"- $origin/cameras/{c.name}/image/depth" for c in ep.cameras],
+            *[f"- $origin/cameras/{c.name}/image/rgb" for c in ep.cameras if c.name != ep.graph_camera],
+        ],
         name="3D: robot, Pose-Object Graph (orange robot nodes, green objects), CoT future (magenta)",
         eye_controls=rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=[0, 0, 1])
         if eye
@@ -111,8 +121,10 @@ def main() -> None:
             images=tuple(b for b, s in zip(c.images, sel, strict=True) if s),
             media_types=tuple(m for m, s in zip(c.media_types, sel, strict=True) if s),
             T_base_cam=None if c.T_base_cam is None else c.T_base_cam[keep],
-            depth_frames=None,
-            depth=(),
+            depth_frames=None if c.depth_frames is None else c.depth_frames[c.depth_frames >= half] - half,
+            depth=tuple(d for f, d in zip(c.depth_frames, c.depth, strict=True) if f >= half)
+            if c.depth_frames is not None
+            else (),
         )
 
     g = ep.graph
