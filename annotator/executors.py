@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import dataclasses
 import io
 import multiprocessing as mp
 import os
@@ -72,6 +73,8 @@ class EpisodeOutcome:
     stages: dict[str, str]
     reason: str = ""
     seconds: float = 0.0
+    # stage -> wall seconds spent in it (skipped stages: the time to check the marker)
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -99,13 +102,19 @@ class RunResult:
     def render(self) -> str:
         lines = [f"run: {len(self.outcomes)} episodes in {self.seconds:.1f} s"]
         for s, c in self.counts().items():
-            lines.append(f"  {s:7s} done {c['done']:4d}  skipped (current) {c['skipped']:4d}  failed {c['failed']:4d}")
+            lines.append(
+                f"  {s:7s} done {c['done']:4d}  skipped (current) {c['skipped']:4d}  failed {c['failed']:4d}"
+            )
         for o in self.outcomes:
             if not o.ok:
                 lines.append(f"  FAILED {o.episode}: {o.reason}")
         if self.shard_summary:
-            lines.append("  shards: " + " ".join(f"{k}={v}" for k, v in self.shard_summary.items()
-                                                   if isinstance(v, int | float | str)))
+            lines.append(
+                "  shards: "
+                + " ".join(
+                    f"{k}={v}" for k, v in self.shard_summary.items() if isinstance(v, int | float | str)
+                )
+            )
         elif self.outcomes and not self.ok:
             lines.append("  shards: none written")
         return "\n".join(lines)
@@ -178,6 +187,7 @@ def process_episode(log: Path, cfg: PipelineConfig, work_root: Path) -> EpisodeO
     log = Path(log)
     episode = episode_id(log)
     stages: dict[str, str] = {}
+    secs: dict[str, float] = {}
     stage = "ingest"
     remove_stale_temporaries(work.episode_dir(episode))
     buf = io.StringIO()
@@ -185,32 +195,50 @@ def process_episode(log: Path, cfg: PipelineConfig, work_root: Path) -> EpisodeO
         with _captured() as buf:
             already = work.done_record(episode, "ingest") is not None
             results = list(ingest_logs([log], cfg, work))
+        secs["ingest"] = round(time.perf_counter() - t0, 3)
         stages["ingest"] = "skipped" if already and all(st.get("skipped") for _, st in results) else "done"
         _write_log(work, episode, "ingest", f"{buf.getvalue()}{log}: {stages['ingest']}: {results}\n")
         for ep, _stats in results:
             for stage in EPISODE_STAGES:
+                t_stage = time.perf_counter()
                 with _captured() as buf:
                     res = run_stage(stage, ep, cfg, work)
+                secs[stage] = round(time.perf_counter() - t_stage, 3)
                 stages[stage] = "skipped" if res.skipped else "done"
                 state = "skipped (current)" if res.skipped else "done"
                 _write_log(work, ep, stage, f"{buf.getvalue()}{state}: {res.stats}\n")
     except AnnotatorError as err:
-        return _failed(work, log, episode, stage, stages, str(err), f"{buf.getvalue()}error: {err}\n", t0)
+        return _failed(
+            work, log, episode, stage, stages, str(err), f"{buf.getvalue()}error: {err}\n", t0, secs
+        )
     except Exception as err:  # a bug: keep the traceback in the log, the one line in the status
-        reason = " ".join(f"internal error in stage {stage}: {type(err).__name__}: {err} "
-                          f"(see {work.logs_dir / f'{episode}.{stage}.log'})".split())
-        return _failed(work, log, episode, stage, stages, reason, buf.getvalue() + traceback.format_exc(), t0)
-    return EpisodeOutcome(str(log), episode, stages, "", time.perf_counter() - t0)
+        reason = " ".join(
+            f"internal error in stage {stage}: {type(err).__name__}: {err} "
+            f"(see {work.logs_dir / f'{episode}.{stage}.log'})".split()
+        )
+        return _failed(
+            work, log, episode, stage, stages, reason, buf.getvalue() + traceback.format_exc(), t0, secs
+        )
+    return EpisodeOutcome(str(log), episode, stages, "", time.perf_counter() - t0, secs)
 
 
-def _failed(work: Workdir, log: Path, episode: str, stage: str, stages: dict[str, str], reason: str,
-            text: str, t0: float) -> EpisodeOutcome:
+def _failed(
+    work: Workdir,
+    log: Path,
+    episode: str,
+    stage: str,
+    stages: dict[str, str],
+    reason: str,
+    text: str,
+    t0: float,
+    secs: dict[str, float],
+) -> EpisodeOutcome:
     stages[stage] = "failed"
     work.mark_failed(episode, stage, reason)
     _write_log(work, episode, stage, text)
-    for later in STAGES[STAGES.index(stage) + 1:]:  # an older failure further on is moot now: pending
+    for later in STAGES[STAGES.index(stage) + 1 :]:  # an older failure further on is moot now: pending
         (work.status_dir / f"{episode}.{later}.failed.json").unlink(missing_ok=True)
-    return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0)
+    return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0, secs)
 
 
 # ----------------------------------------------------------------------------------- progress
@@ -227,8 +255,14 @@ class _Progress:
         self.work = work
         self.since = time.time() - 1.0
         self.pending = {(ep, s) for ep in episodes for s in STAGES}
-        self.bar = tqdm(total=len(self.pending) + 1, desc="run", unit="stage", file=sys.stderr,
-                        disable=not sys.stderr.isatty(), dynamic_ncols=True)
+        self.bar = tqdm(
+            total=len(self.pending) + 1,
+            desc="run",
+            unit="stage",
+            file=sys.stderr,
+            disable=not sys.stderr.isatty(),
+            dynamic_ncols=True,
+        )
         self.failed = 0
 
     def _done(self, keys: Iterable[tuple[str, str]]) -> None:
@@ -265,8 +299,14 @@ class _Progress:
 Runner = Callable[[Path, PipelineConfig, Path], EpisodeOutcome]
 
 
-def _run_local(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: Callable[[EpisodeOutcome], None],
-               poll: Callable[[], None], fn: Runner = process_episode) -> None:
+def _run_local(
+    logs: list[Path],
+    cfg: PipelineConfig,
+    opts: RunOptions,
+    on_done: Callable[[EpisodeOutcome], None],
+    poll: Callable[[], None],
+    fn: Runner = process_episode,
+) -> None:
     if opts.workers <= 1:
         for log in logs:
             on_done(fn(log, cfg, opts.work))
@@ -282,37 +322,55 @@ def _run_local(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done:
                 try:
                     on_done(fut.result())
                 except cf.process.BrokenProcessPool as err:  # a worker was killed (OOM killer, signal)
-                    on_done(_infrastructure_failure(futures[fut], f"its worker process died ({err})"))
+                    on_done(
+                        _infrastructure_failure(opts.work, futures[fut], f"its worker process died ({err})")
+                    )
 
 
-def _infrastructure_failure(log: Path, why: str) -> EpisodeOutcome:
-    return EpisodeOutcome(str(log), episode_id(log), {}, f"{log}: {why}; rerun to retry it")
+def _infrastructure_failure(work_root: Path, log: Path, why: str) -> EpisodeOutcome:
+    """The outcome of an episode whose worker died: recorded against the first stage not complete."""
+    work, episode = Workdir(work_root), episode_id(log)
+    stage = next((s for s in STAGES if work.done_record(episode, s) is None), STAGES[-1])
+    reason = " ".join(f"{log}: {why}; rerun to retry it".split())
+    work.mark_failed(episode, stage, reason)
+    return EpisodeOutcome(str(log), episode, {stage: "failed"}, reason)
 
 
 def ray_init(address: str | None, num_cpus: int | None = None) -> Any:
     """Connect to a cluster at ``address`` or start a small local one on 127.0.0.1; return ``ray``."""
+    # Before the import: Ray reads some of these when it is imported. Loopback only, no token
+    # authentication, no usage statistics (a local cluster must not be reachable from outside).
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     try:
         import ray
     except ImportError as err:
         from annotator.errors import MissingExtraError
 
         raise MissingExtraError("ray", "ray", "--executor ray") from err
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     if not ray.is_initialized():
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(include_dashboard=False, log_to_driver=False, object_store_memory=RAY_OBJECT_STORE_BYTES,
-                     num_cpus=num_cpus, _node_ip_address="127.0.0.1")
+            ray.init(
+                include_dashboard=False,
+                log_to_driver=False,
+                object_store_memory=RAY_OBJECT_STORE_BYTES,
+                num_cpus=num_cpus,
+                _node_ip_address="127.0.0.1",
+            )
     return ray
 
 
-def _run_ray(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: Callable[[EpisodeOutcome], None],
-             poll: Callable[[], None], fn: Runner = process_episode) -> None:
-    import ray as _ray_mod  # noqa: F401  (a clear MissingExtraError comes from ray_init)
-
+def _run_ray(
+    logs: list[Path],
+    cfg: PipelineConfig,
+    opts: RunOptions,
+    on_done: Callable[[EpisodeOutcome], None],
+    poll: Callable[[], None],
+    fn: Runner = process_episode,
+) -> None:
     started_here = not _ray_is_initialized()
     ray = ray_init(opts.address, num_cpus=opts.workers)
     try:
@@ -336,8 +394,13 @@ def _run_ray(logs: list[Path], cfg: PipelineConfig, opts: RunOptions, on_done: C
                     on_done(ray.get(ref))
                 except RayError as err:  # the worker (or its node) died more often than max_retries
                     first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-                    on_done(_infrastructure_failure(
-                        log, f"the Ray task failed {opts.max_retries + 1} times ({type(err).__name__}: {first})"))
+                    on_done(
+                        _infrastructure_failure(
+                            opts.work,
+                            log,
+                            f"the Ray task failed {opts.max_retries + 1} times ({type(err).__name__}: {first})",
+                        )
+                    )
     finally:
         if started_here:
             ray.shutdown()
@@ -363,7 +426,7 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
         raise ConfigError("annotate run: no logs given; pass MCAP files, ROS 1 bags or ROS 2 bag folders")
     t0 = time.perf_counter()
     # Absolute paths: Ray workers (possibly on other nodes) do not share the driver's working folder.
-    opts = RunOptions(**{**opts.__dict__, "work": Path(opts.work).resolve(), "out": Path(opts.out).resolve()})
+    opts = dataclasses.replace(opts, work=Path(opts.work).resolve(), out=Path(opts.out).resolve())
     work = Workdir(opts.work)
     work.save_pipeline(cfg)
     logs = sorted({Path(p).resolve() for p in opts.logs})
@@ -425,7 +488,9 @@ class StatusReport:
         for s, c in self.counts().items():
             lines.append(f"  {s:7s} " + "  ".join(f"{k} {v}" for k, v in c.items()))
         for (ep, stage), reason in sorted(self.failures.items()):
-            lines.append(f"  FAILED {ep} [{stage}]: {reason} (log: {self.work / 'logs' / f'{ep}.{stage}.log'})")
+            lines.append(
+                f"  FAILED {ep} [{stage}]: {reason} (log: {self.work / 'logs' / f'{ep}.{stage}.log'})"
+            )
         return "\n".join(lines)
 
 

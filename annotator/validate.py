@@ -26,7 +26,18 @@ import pyarrow.parquet as pq
 from annotator import schemas
 
 KNOWN_SCHEMA_VERSIONS = (1,)
-CHECKS = ("meta", "schema_version", "columns", "indices", "stamps", "finite", "images", "depth", "stats", "split")
+CHECKS = (
+    "meta",
+    "schema_version",
+    "columns",
+    "indices",
+    "stamps",
+    "finite",
+    "images",
+    "depth",
+    "stats",
+    "split",
+)
 STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99")
 JPEG_SOI, JPEG_EOI, PNG_MAGIC = b"\xff\xd8", b"\xff\xd9", b"\x89PNG\r\n\x1a\n"
 FINITE_COLUMNS = ("timestamp", "observation.state", "action", "graph.node_positions")
@@ -52,8 +63,10 @@ class Report:
         self.problems[kind].append(message)
 
     def render(self) -> str:
-        lines = [f"validate {self.path}: {'ok' if self.ok else 'FAILED'} ({self.files} files, {self.rows} rows, "
-                 f"{self.images_decoded} images decoded)"]
+        lines = [
+            f"validate {self.path}: {'ok' if self.ok else 'FAILED'} ({self.files} files, {self.rows} rows, "
+            f"{self.images_decoded} images decoded)"
+        ]
         for w in self.writers:
             lines.append(f"  written by {w}")
         for kind in CHECKS:
@@ -97,9 +110,15 @@ def expected_schema(version: int, info: dict[str, Any]) -> list[tuple[str, pa.Da
     spec = schemas.load_schema_file("shard")
     if int(spec["version"]) != version:  # only one version exists so far
         return []
-    cols: list[tuple[str, pa.DataType | None]] = [(f["name"], schemas.parse_type(f["type"])) for f in spec["fields"]]
+    cols: list[tuple[str, pa.DataType | None]] = [
+        (f["name"], schemas.parse_type(f["type"])) for f in spec["fields"]
+    ]
     for cam in info.get("cameras", {}).values():
-        for key, typ in (("image", pa.binary()), ("depth", pa.binary()), ("extrinsics", pa.list_(pa.float64(), 16))):
+        for key, typ in (
+            ("image", pa.binary()),
+            ("depth", pa.binary()),
+            ("extrinsics", pa.list_(pa.float64(), 16)),
+        ):
             if key in cam.get("columns", {}):
                 cols.append((cam["columns"][key], typ))
     return cols
@@ -127,7 +146,11 @@ class _Acc:
 
 def _flat(col: pa.ChunkedArray | pa.Array) -> np.ndarray:
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
+    while (
+        pa.types.is_list(arr.type)
+        or pa.types.is_fixed_size_list(arr.type)
+        or pa.types.is_large_list(arr.type)
+    ):
         arr = pc.list_flatten(arr)
     return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)
 
@@ -158,9 +181,12 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
 
     info_version = (info.get("schema") or {}).get("version")
     if info_version not in KNOWN_SCHEMA_VERSIONS:
-        report.add("schema_version", f"{path / 'meta/info.json'}: schema version {info_version!r} is not known "
-                   f"(this annotator reads {', '.join(map(str, KNOWN_SCHEMA_VERSIONS))}); use the annotator that "
-                   f"wrote it ({info.get('annotator_version', '?')}) or rerun 'annotate shard'")
+        report.add(
+            "schema_version",
+            f"{path / 'meta/info.json'}: schema version {info_version!r} is not known "
+            f"(this annotator reads {', '.join(map(str, KNOWN_SCHEMA_VERSIONS))}); use the annotator that "
+            f"wrote it ({info.get('annotator_version', '?')}) or rerun 'annotate shard'",
+        )
     files = list(info.get("files", []))
     on_disk = sorted(str(p.relative_to(path)) for p in (path / "data").glob("*.parquet"))
     for extra in sorted(set(on_disk) - set(files)):
@@ -176,12 +202,17 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
             report.add("split", f"{path / 'meta/split.json'}: episode {missing[0]} is in no split")
         unknown = sorted((tr | va) - set(eps_by_index))
         if unknown:
-            report.add("split", f"{path / 'meta/split.json'}: episode {unknown[0]} is not in meta/episodes.jsonl")
+            report.add(
+                "split", f"{path / 'meta/split.json'}: episode {unknown[0]} is not in meta/episodes.jsonl"
+            )
 
     cameras = info.get("cameras", {})
     image_cols = {cam["columns"]["image"]: (name, cam) for name, cam in cameras.items() if "columns" in cam}
-    depth_cols = {cam["columns"]["depth"]: (name, cam) for name, cam in cameras.items()
-                  if "depth" in cam.get("columns", {})}
+    depth_cols = {
+        cam["columns"]["depth"]: (name, cam)
+        for name, cam in cameras.items()
+        if "depth" in cam.get("columns", {})
+    }
     state_acc, action_acc = _Acc(), _Acc()
     seen_rows: dict[int, int] = defaultdict(int)
     last_stamp: dict[int, int] = {}
@@ -205,11 +236,16 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
         report.files += 1
         meta = pf.schema_arrow.metadata or {}
         fver = meta.get(schemas.SCHEMA_VERSION_KEY, b"?").decode()
-        writers.add(f"annotator {meta.get(b'graphcot.annotator_version', b'?').decode()}, schema "
-                    f"{meta.get(schemas.SCHEMA_NAME_KEY, b'?').decode()} v{fver}")
+        writers.add(
+            f"annotator {meta.get(b'graphcot.annotator_version', b'?').decode()}, schema "
+            f"{meta.get(schemas.SCHEMA_NAME_KEY, b'?').decode()} v{fver}"
+        )
         if not fver.isdigit() or int(fver) not in KNOWN_SCHEMA_VERSIONS:
-            report.add("schema_version", f"{fpath}: schema version '{fver}' in the Parquet metadata is not known "
-                       f"(this annotator reads {', '.join(map(str, KNOWN_SCHEMA_VERSIONS))})")
+            report.add(
+                "schema_version",
+                f"{fpath}: schema version '{fver}' in the Parquet metadata is not known "
+                f"(this annotator reads {', '.join(map(str, KNOWN_SCHEMA_VERSIONS))})",
+            )
             unread.add(rel)
             expect_index += pf.metadata.num_rows
             continue
@@ -218,14 +254,18 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
             if col not in names:
                 report.add("columns", f"{fpath}: column '{col}' is missing")
             elif typ is not None and pf.schema_arrow.field(col).type != typ:
-                report.add("columns", f"{fpath}: column '{col}' has type {pf.schema_arrow.field(col).type}, "
-                           f"expected {typ}")
+                report.add(
+                    "columns",
+                    f"{fpath}: column '{col}' has type {pf.schema_arrow.field(col).type}, expected {typ}",
+                )
         row0 = 0
         for g in range(pf.num_row_groups):
             t = pf.read_row_group(g)
             n = t.num_rows
             report.rows += n
-            _check_indices(report, fpath, t, row0, eps_by_index, rel, seen_rows, last_frame, last_stamp, expect_index)
+            _check_indices(
+                report, fpath, t, row0, eps_by_index, rel, seen_rows, last_frame, last_stamp, expect_index
+            )
             expect_index += n
             _check_finite(report, fpath, t, row0)
             _check_images(report, fpath, t, row0, image_cols, sample)
@@ -245,10 +285,18 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
         if e.get("shard") in unread:
             continue
         if seen_rows.get(idx, 0) != int(e.get("length", -1)):
-            report.add("indices", f"{path / 'meta/episodes.jsonl'}: episode {idx} has length {e.get('length')} but "
-                       f"{seen_rows.get(idx, 0)} rows in the data")
+            report.add(
+                "indices",
+                f"{path / 'meta/episodes.jsonl'}: episode {idx} has length {e.get('length')} but "
+                f"{seen_rows.get(idx, 0)} rows in the data",
+            )
     if stats is not None:
-        _check_stats(report, path / "meta" / "stats.json", stats, {"observation.state": state_acc, "action": action_acc})
+        _check_stats(
+            report,
+            path / "meta" / "stats.json",
+            stats,
+            {"observation.state": state_acc, "action": action_acc},
+        )
     return report
 
 
@@ -258,9 +306,18 @@ def _where(fpath: Path, t: pa.Table, row0: int, i: int) -> str:
     return f"{fpath}: row {row0 + i} (episode {ep}, frame {fr})"
 
 
-def _check_indices(report: Report, fpath: Path, t: pa.Table, row0: int, eps: dict[int, dict[str, Any]], rel: str,
-                   seen: dict[int, int], last_frame: dict[int, int], last_stamp: dict[int, int],
-                   expect_index: int) -> None:
+def _check_indices(
+    report: Report,
+    fpath: Path,
+    t: pa.Table,
+    row0: int,
+    eps: dict[int, dict[str, Any]],
+    rel: str,
+    seen: dict[int, int],
+    last_frame: dict[int, int],
+    last_stamp: dict[int, int],
+    expect_index: int,
+) -> None:
     cols = t.schema.names
     if not all(c in cols for c in ("episode_index", "frame_index", "index")):
         return
@@ -274,21 +331,31 @@ def _check_indices(report: Report, fpath: Path, t: pa.Table, row0: int, eps: dic
         if ix[i] != expect_index + i:
             report.add("indices", f"{_where(fpath, t, row0, i)}: index {ix[i]}, expected {expect_index + i}")
         if meta is None:
-            report.add("indices", f"{_where(fpath, t, row0, i)}: episode_index {e} is not in meta/episodes.jsonl")
+            report.add(
+                "indices", f"{_where(fpath, t, row0, i)}: episode_index {e} is not in meta/episodes.jsonl"
+            )
             continue
         if meta.get("shard") != rel:
             report.add("indices", f"{_where(fpath, t, row0, i)}: episode {e} belongs to {meta.get('shard')}")
         if not (int(meta["row_start"]) <= ix[i] < int(meta["row_end"])):
-            report.add("indices", f"{_where(fpath, t, row0, i)}: index {ix[i]} is outside the episode's rows "
-                       f"[{meta['row_start']}, {meta['row_end']})")
+            report.add(
+                "indices",
+                f"{_where(fpath, t, row0, i)}: index {ix[i]} is outside the episode's rows "
+                f"[{meta['row_start']}, {meta['row_end']})",
+            )
         if e in last_frame and fr[i] <= last_frame[e]:
-            report.add("indices", f"{_where(fpath, t, row0, i)}: frame_index {fr[i]} is not after {last_frame[e]}")
+            report.add(
+                "indices", f"{_where(fpath, t, row0, i)}: frame_index {fr[i]} is not after {last_frame[e]}"
+            )
         last_frame[e] = int(fr[i])
         seen[e] += 1
         if st is not None:
             if e in last_stamp and st[i] <= last_stamp[e]:
-                report.add("stamps", f"{_where(fpath, t, row0, i)}: stamp_ns {st[i]} is not after the previous "
-                           f"{last_stamp[e]}")
+                report.add(
+                    "stamps",
+                    f"{_where(fpath, t, row0, i)}: stamp_ns {st[i]} is not after the previous "
+                    f"{last_stamp[e]}",
+                )
             last_stamp[e] = int(st[i])
 
 
@@ -303,12 +370,15 @@ def _check_finite(report: Report, fpath: Path, t: pa.Table, row0: int) -> None:
         # find the first bad row
         for i in range(t.num_rows):
             if not np.isfinite(_flat(arr.slice(i, 1))).all():
-                report.add("finite", f"{_where(fpath, t, row0, i)}: column '{col}' has a NaN or infinite value")
+                report.add(
+                    "finite", f"{_where(fpath, t, row0, i)}: column '{col}' has a NaN or infinite value"
+                )
                 break
 
 
-def _check_images(report: Report, fpath: Path, t: pa.Table, row0: int, cols: dict[str, tuple[str, Any]],
-                  sample: int | None) -> None:
+def _check_images(
+    report: Report, fpath: Path, t: pa.Table, row0: int, cols: dict[str, tuple[str, Any]], sample: int | None
+) -> None:
     import cv2
 
     for col, (_name, cam) in cols.items():
@@ -329,12 +399,16 @@ def _check_images(report: Report, fpath: Path, t: pa.Table, row0: int, cols: dic
                 report.images_decoded += 1
                 bad = img is None or img.shape[:2] != (cam.get("height"), cam.get("width"))
             if bad:
-                report.add("images", f"{_where(fpath, t, row0, i)}: column '{col}' holds an image that does not "
-                           f"decode as a {cam.get('width')}x{cam.get('height')} {enc}")
+                report.add(
+                    "images",
+                    f"{_where(fpath, t, row0, i)}: column '{col}' holds an image that does not "
+                    f"decode as a {cam.get('width')}x{cam.get('height')} {enc}",
+                )
 
 
-def _check_depth(report: Report, fpath: Path, t: pa.Table, row0: int, cols: dict[str, tuple[str, Any]],
-                 sample: int | None) -> None:
+def _check_depth(
+    report: Report, fpath: Path, t: pa.Table, row0: int, cols: dict[str, tuple[str, Any]], sample: int | None
+) -> None:
     import cv2
 
     for col, (_name, cam) in cols.items():
@@ -355,8 +429,11 @@ def _check_depth(report: Report, fpath: Path, t: pa.Table, row0: int, cols: dict
             else:
                 bad = len(data) != h * w * 2
             if bad:
-                report.add("depth", f"{_where(fpath, t, row0, i)}: column '{col}' is not a {w}x{h} uint16 depth image "
-                           f"({d.get('encoding')})")
+                report.add(
+                    "depth",
+                    f"{_where(fpath, t, row0, i)}: column '{col}' is not a {w}x{h} uint16 depth image "
+                    f"({d.get('encoding')})",
+                )
 
 
 def _check_stats(report: Report, where: Path, stats: dict[str, Any], accs: dict[str, _Acc]) -> None:
@@ -375,7 +452,9 @@ def _check_stats(report: Report, where: Path, stats: dict[str, Any], accs: dict[
         dim = len(acc.total)
         bad_len = [k for k, a in arrs.items() if a.shape != (dim,)]
         if bad_len:
-            report.add("stats", f"{where}: '{key}.{bad_len[0]}' has {arrs[bad_len[0]].size} values, the data {dim}")
+            report.add(
+                "stats", f"{where}: '{key}.{bad_len[0]}' has {arrs[bad_len[0]].size} values, the data {dim}"
+            )
             continue
         if not all(np.isfinite(a).all() for a in arrs.values()):
             report.add("stats", f"{where}: '{key}' has a NaN or infinite value")
@@ -388,10 +467,20 @@ def _check_stats(report: Report, where: Path, stats: dict[str, Any], accs: dict[
         for name, got in checks:
             j = np.flatnonzero(np.abs(arrs[name] - got) > scale)
             if len(j):
-                report.add("stats", f"{where}: '{key}.{name}'[{j[0]}] is {arrs[name][j[0]]:.6g}, the data gives "
-                           f"{got[j[0]]:.6g}")
-        order = (arrs["min"] <= arrs["q01"] + 1e-9) & (arrs["q01"] <= arrs["q99"] + 1e-9) & \
-            (arrs["q99"] <= arrs["max"] + 1e-9) & (arrs["std"] >= 0)
+                report.add(
+                    "stats",
+                    f"{where}: '{key}.{name}'[{j[0]}] is {arrs[name][j[0]]:.6g}, the data gives "
+                    f"{got[j[0]]:.6g}",
+                )
+        order = (
+            (arrs["min"] <= arrs["q01"] + 1e-9)
+            & (arrs["q01"] <= arrs["q99"] + 1e-9)
+            & (arrs["q99"] <= arrs["max"] + 1e-9)
+            & (arrs["std"] >= 0)
+        )
         if not order.all():
             bad = int(np.flatnonzero(~order)[0])
-            report.add("stats", f"{where}: '{key}' dimension {bad}: min <= q01 <= q99 <= max or std >= 0 does not hold")
+            report.add(
+                "stats",
+                f"{where}: '{key}' dimension {bad}: min <= q01 <= q99 <= max or std >= 0 does not hold",
+            )

@@ -40,13 +40,21 @@ def main() -> None:
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        s = make_work(Path(tmp), n_episodes=args.episodes, frames=args.frames, width=args.width,
-                      height=args.height, row_group_rows=64)
+        s = make_work(
+            Path(tmp),
+            n_episodes=args.episodes,
+            frames=args.frames,
+            width=args.width,
+            height=args.height,
+            row_group_rows=64,
+        )
         out = Path(tmp) / "S"
         build_shards(s.work, s.cfg, s.episodes, out)
         opts = DatasetOptions(split="all", shuffle_buffer=128)
-        print(f"shards: {args.episodes} episodes x {args.frames} frames, 3 cameras {args.width}x{args.height} JPEG, "
-              f"model input {opts.image_size[0]}x{opts.image_size[1]}")
+        print(
+            f"shards: {args.episodes} episodes x {args.frames} frames, 3 cameras {args.width}x{args.height} JPEG, "
+            f"model input {opts.image_size[0]}x{opts.image_size[1]}"
+        )
 
         rates = {}
         for workers in (0, 2):
@@ -59,7 +67,9 @@ def main() -> None:
                 n += next(it)["state"].shape[0]
             rates[workers] = n / (time.perf_counter() - t)
             del it
-        print(f"samples/s  workers=0: {rates[0]:8.1f}   workers=2: {rates[2]:8.1f}   ratio {rates[2] / rates[0]:.2f}x")
+        print(
+            f"samples/s  workers=0: {rates[0]:8.1f}   workers=2: {rates[2]:8.1f}   ratio {rates[2] / rates[0]:.2f}x"
+        )
 
         ds = ShardDataset(out, DatasetOptions(split="all", shuffle_buffer=0, loop=False))
         t0 = time.perf_counter()
@@ -76,18 +86,25 @@ def main() -> None:
             tr(r)
         t_all = time.perf_counter() - t0
         total = t_read + t_all
-        print(f"one pass over {len(rows)} rows: read row groups {t_read:.3f} s, transform {t_all:.3f} s "
-              f"(of which image decode+resize {t_img:.3f} s)")
-        print(f"share of time decoding images: {t_img / total:.0%} (reading {t_read / total:.0%}, "
-              f"rest of transform {(t_all - t_img) / total:.0%})")
+        print(
+            f"one pass over {len(rows)} rows: read row groups {t_read:.3f} s, transform {t_all:.3f} s "
+            f"(of which image decode+resize {t_img:.3f} s)"
+        )
+        print(
+            f"share of time decoding images: {t_img / total:.0%} (reading {t_read / total:.0%}, "
+            f"rest of transform {(t_all - t_img) / total:.0%})"
+        )
 
         jpegs = [r["images"]["head"] for r in rows[:100] if r["images"]["head"] is not None]
         w, h = opts.image_size
 
         def full() -> None:
             for b in jpegs:
-                cv2.resize(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), (w, h),
-                           interpolation=cv2.INTER_AREA)
+                cv2.resize(
+                    cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR),
+                    (w, h),
+                    interpolation=cv2.INTER_AREA,
+                )
 
         def reduced() -> None:
             for b in jpegs:

@@ -45,8 +45,15 @@ def main() -> None:
     rows = []
     for level in (1, 3):
         enc = [cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].tobytes() for f in frames]
-        te = timed(lambda level=level: [cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level]) for f in frames], 1) / len(frames)
-        td = timed(lambda enc=enc: [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED) for b in enc], 1) / len(frames)
+        te = timed(
+            lambda level=level: [
+                cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level]) for f in frames
+            ],
+            1,
+        ) / len(frames)
+        td = timed(
+            lambda enc=enc: [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED) for b in enc], 1
+        ) / len(frames)
         rows.append((f"png level {level}", te, td, np.mean([len(b) for b in enc])))
     cz = zstandard.ZstdCompressor(level=3)
     dz = zstandard.ZstdDecompressor()
@@ -67,8 +74,10 @@ def main() -> None:
     rows.append(("parquet zstd-3 column", te, td, len(blob) / len(frames)))
     base = rows[-1][1]
     for name, te, td, size in rows:
-        print(f"{name:24s} encode {te:6.2f} ms ({te / base:5.1f}x parquet)  decode {td:6.2f} ms  "
-              f"{size / 1e3:7.1f} kB ({size / raw:.2f} of raw)")
+        print(
+            f"{name:24s} encode {te:6.2f} ms ({te / base:5.1f}x parquet)  decode {td:6.2f} ms  "
+            f"{size / 1e3:7.1f} kB ({size / raw:.2f} of raw)"
+        )
 
 
 if __name__ == "__main__":

@@ -2,9 +2,13 @@
 against the least work any converter must do, and the real-time factor.
 
 The least work: one bare read of every log with mcap's reader plus one write of the same payload bytes
-to Parquet with the shards' codec (zstd). Everything is measured side by side in one run.
+to Parquet with the shards' codec (zstd, level [shard] zstd_level). Everything is measured side by side
+in one run, on the same simulated episodes; each executor row starts from an empty work folder (a Ray
+row includes starting and stopping its local cluster). Where the time goes: the per-stage wall seconds
+of the 1-worker local run, summed over the episodes.
 
     .venv/bin/python benchmarks/bench_run.py [--episodes 3] [--seconds 6] [--resolution 640x480]
+        [--executors local:1,local:2,ray:1,ray:2] [--logs DIR (reuse simulated logs)]
 """
 
 from __future__ import annotations
@@ -20,11 +24,13 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 
 ROOT = Path(__file__).resolve().parent.parent
+PIPELINE = ROOT / "pipelines" / "sim_food_preparation.toml"
 
 
-def least_work(logs: list[Path], out: Path) -> float:
+def least_work(logs: list[Path], out: Path, zstd_level: int) -> float:
     """Seconds for one bare read of the logs plus one zstd Parquet write of their payload bytes."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -34,31 +40,44 @@ def least_work(logs: list[Path], out: Path) -> float:
     for i, log in enumerate(logs):
         topics, times, payloads = [], [], []
         with open(log, "rb") as fh:
-            for schema, channel, message in make_reader(fh).iter_messages():
-                del schema
+            for _schema, channel, message in make_reader(fh).iter_messages():
                 topics.append(channel.topic)
                 times.append(message.log_time)
                 payloads.append(message.data)
-        table = pa.table({"topic": topics, "log_time_ns": pa.array(times, pa.int64()), "data": pa.array(payloads, pa.binary())})
-        pq.write_table(table, out / f"least_{i}.parquet", compression="zstd", row_group_size=64)
+        table = pa.table(
+            {
+                "topic": topics,
+                "log_time_ns": pa.array(times, pa.int64()),
+                "data": pa.array(payloads, pa.binary()),
+            }
+        )
+        pq.write_table(
+            table,
+            out / f"least_{i}.parquet",
+            compression="zstd",
+            compression_level=zstd_level,
+            row_group_size=64,
+        )
     return time.perf_counter() - t0
 
 
-def timed_run(logs: list[Path], pipeline: Path, tmp: Path, executor: str, workers: int) -> float:
+def timed_run(logs: list[Path], tmp: Path, executor: str, workers: int):  # type: ignore[no-untyped-def]
     from annotator.config import load_pipeline
     from annotator.executors import RunOptions, run_pipeline
 
     work, out = tmp / f"work_{executor}_{workers}", tmp / f"shards_{executor}_{workers}"
     shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(out, ignore_errors=True)
-    cfg = load_pipeline(pipeline)
+    cfg = load_pipeline(PIPELINE)
     t0 = time.perf_counter()
-    res = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=executor, workers=workers), cfg)
+    res = run_pipeline(
+        RunOptions(logs=tuple(logs), work=work, out=out, executor=executor, workers=workers), cfg
+    )
     dt = time.perf_counter() - t0
     if not res.ok:
         print(res.render(), file=sys.stderr)
         raise SystemExit(1)
-    return dt
+    return dt, res
 
 
 def main() -> None:
@@ -66,29 +85,65 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--resolution", default="640x480")
-    ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--executors", default="local:1,local:2,ray:1,ray:2")
+    ap.add_argument("--logs", type=Path, default=None, help="a folder for the simulated logs (kept, reused)")
     args = ap.parse_args()
 
+    from annotator.config import load_pipeline
     from annotator.sim.generate import SimOptions, simulate
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
     try:
-        logs = simulate(SimOptions.parse(task="food_preparation", variant=1, episodes=args.episodes,
-                                         seconds=args.seconds, resolution=args.resolution, fmt="mcap", seed=0,
-                                         out=tmp / "logs"))
-        pipeline = ROOT / "pipelines" / "sim_food_preparation.toml"
+        logs_dir = args.logs or tmp / "logs"
+        key = f"{args.episodes}x{args.seconds:g}s_{args.resolution}"
+        logs = sorted((logs_dir / key).glob("*.mcap"))
+        if len(logs) != args.episodes:
+            t0 = time.perf_counter()
+            logs = simulate(
+                SimOptions.parse(
+                    task="food_preparation",
+                    variant=1,
+                    episodes=args.episodes,
+                    seconds=args.seconds,
+                    resolution=args.resolution,
+                    fmt="mcap",
+                    seed=0,
+                    out=logs_dir / key,
+                )
+            )
+            print(f"simulated {args.episodes} episodes in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         sim_seconds = args.episodes * args.seconds
-        rows = []
-        base = least_work(logs, tmp)
-        executors = [("local", 1), ("local", 2)] + ([] if args.no_ray else [("ray", 1), ("ray", 2)])
-        for ex, w in executors:
-            dt = timed_run(logs, pipeline, tmp, ex, w)
-            rows.append((ex, w, dt, args.episodes / dt * 60.0, dt / base, sim_seconds / dt))
-        print(f"{args.episodes} episodes x {args.seconds:.0f} s, three {args.resolution} RGB-D cameras at 30 Hz + 150 Hz streams")
+        base = least_work(logs, tmp, load_pipeline(PIPELINE).shard.zstd_level)
+        rows, stage_secs = [], {}
+        for spec in args.executors.split(","):
+            ex, w = spec.split(":")
+            dt, res = timed_run(logs, tmp, ex, int(w))
+            rows.append((ex, int(w), dt, args.episodes / dt * 60.0, dt / base, sim_seconds / dt))
+            if not stage_secs:
+                for o in res.outcomes:
+                    for s, v in o.stage_seconds.items():
+                        stage_secs[s] = stage_secs.get(s, 0.0) + v
+                stage_secs["shard (build)"] = (
+                    res.seconds - sum(o.seconds for o in res.outcomes) if int(w) == 1 else 0
+                )
+        mb = sum(p.stat().st_size for p in logs) / 1e6
+        print(
+            f"{args.episodes} episodes x {args.seconds:g} s ({mb:.0f} MB of MCAP), three {args.resolution} RGB-D "
+            f"cameras at 30 Hz + 150 Hz streams; {os.cpu_count()} CPUs"
+        )
         print(f"least work (bare mcap read + zstd Parquet write of the payload): {base:.2f} s")
-        print(f"{'executor':8s} {'workers':>7s} {'seconds':>8s} {'episodes/min':>13s} {'vs least work':>14s} {'x real time':>12s}")
+        print(
+            f"{'executor':8s} {'workers':>7s} {'seconds':>8s} {'episodes/min':>13s} {'vs least work':>14s} "
+            f"{'x real time':>12s}"
+        )
         for ex, w, dt, epm, ratio, rt in rows:
             print(f"{ex:8s} {w:7d} {dt:8.2f} {epm:13.2f} {ratio:13.2f}x {rt:11.2f}x")
+        if stage_secs:
+            total = sum(stage_secs.values())
+            print(
+                f"where the time goes ({rows[0][0]}:{rows[0][1]}, summed over episodes): "
+                + ", ".join(f"{s} {v:.1f} s ({100 * v / total:.0f}%)" for s, v in stage_secs.items())
+            )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -16,8 +16,9 @@ from conftest import ROOT, pipeline_for
 PIPELINE = pipeline_for("food_preparation")
 
 
-def two_episode_template(staged_work: Callable[..., Path], sim_log: Callable[..., Path], root: Path
-                         ) -> tuple[Path, tuple[Path, Path]]:
+def two_episode_template(
+    staged_work: Callable[..., Path], sim_log: Callable[..., Path], root: Path
+) -> tuple[Path, tuple[Path, Path]]:
     """A work folder with episode v1 (complete up to cot) and v2 (complete up to graph), and their logs.
 
     Made by copying the session's staged work folders (their markers stay valid: same logs, same
@@ -49,8 +50,14 @@ def tree_bytes(folder: Path) -> dict[str, bytes]:
 
 def start_python(code: str, *args: str | Path) -> subprocess.Popen[str]:
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT / "tests")}
-    return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [sys.executable, "-c", code, *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
 
 
 def wait_for(path: Path, proc: subprocess.Popen[str], timeout_s: float = 120.0) -> None:

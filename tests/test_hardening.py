@@ -74,8 +74,14 @@ def keep(m: Message) -> Out:
 
 def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    return subprocess.run([sys.executable, "-m", "annotator.cli", *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "annotator.cli", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def one_line(text: str, *names: str) -> str:
@@ -190,8 +196,14 @@ def test_missing_camera_info_without_intrinsics(short_log: Path, tmp_path: Path)
     episode = ingest(bad, tmp_path / "W", cfg)
     info = Workdir(tmp_path / "W").done_record(episode, "ingest")
     assert info is not None
-    cam = __import__("json").loads((tmp_path / "W/episodes/noinfo/ingest/camera_info.json").read_text())["head"]
-    assert cam["source"] == "config" and cam["K"][0] == pytest.approx(fx) and (cam["width"], cam["height"]) == (160, 120)
+    cam = __import__("json").loads((tmp_path / "W/episodes/noinfo/ingest/camera_info.json").read_text())[
+        "head"
+    ]
+    assert (
+        cam["source"] == "config"
+        and cam["K"][0] == pytest.approx(fx)
+        and (cam["width"], cam["height"]) == (160, 120)
+    )
 
 
 # ------------------------------------------------------------------------------------------ stamps and gaps
@@ -247,7 +259,9 @@ def _drop_window(log: Path, dst: Path, prefixes: tuple[str, ...], lo: int, hi: i
     return rewrite(log, dst, drop)
 
 
-def test_camera_gap_longer_than_the_tolerance(short_log: Path, short_work: tuple[Path, str], tmp_path: Path) -> None:
+def test_camera_gap_longer_than_the_tolerance(
+    short_log: Path, short_work: tuple[Path, str], tmp_path: Path
+) -> None:
     """A wrist camera silent for 400 ms: those frames are flagged, not an error; the others unchanged."""
     t = head_stamps(short_log)
     lo, hi = int(t[8]), int(t[8] + 400_000_000)
@@ -286,8 +300,12 @@ def test_reference_camera_gap_is_reported(short_log: Path, tmp_path: Path) -> No
     assert removed <= expected <= removed + 2
     gaps = [w for w in report["warnings"] if "reference camera has no frame" in w]
     assert len(gaps) == 1 and stats["warnings"] >= 1
-    one_line(gaps[0], "/head/color/image_raw/compressed", f"{gap / 1e6:.3f} ms after frame 8",
-             f"about {expected} frames missing")
+    one_line(
+        gaps[0],
+        "/head/color/image_raw/compressed",
+        f"{gap / 1e6:.3f} ms after frame 8",
+        f"about {expected} frames missing",
+    )
 
 
 # ------------------------------------------------------------------------------------------ robot model
@@ -360,8 +378,11 @@ def test_all_zero_depth_image_flags_its_nodes(short_log: Path, tmp_path: Path) -
     stage("align", episode, work)
     stats = stage("graph", episode, work)
     assert stats["frames_zero_depth"] == 5
-    frames = pq.read_table(work / "episodes" / episode / "align" / "frames.parquet",
-                           columns=["head.depth.row"]).column(0).to_pylist()
+    frames = (
+        pq.read_table(work / "episodes" / episode / "align" / "frames.parquet", columns=["head.depth.row"])
+        .column(0)
+        .to_pylist()
+    )
     graph = pq.read_table(work / "episodes" / episode / "graph" / "graph.parquet").to_pylist()
     zeroed = [f for f, r in enumerate(frames) if r is not None and 10 <= r < 15]
     assert len(zeroed) == 5
@@ -401,8 +422,10 @@ def _toml(tmp_path: Path, edit: Callable[[str], str]) -> Path:
 @pytest.mark.parametrize(
     ("edit", "names"),
     [
-        (lambda s: s.replace("state_max_gap_ms = 20.0", "state_max_gap_ms = 20.0\nstate_max_gap = 5"),
-         ["[align] state_max_gap", "unknown key", "state_max_gap_ms"]),
+        (
+            lambda s: s.replace("state_max_gap_ms = 20.0", "state_max_gap_ms = 20.0\nstate_max_gap = 5"),
+            ["[align] state_max_gap", "unknown key", "state_max_gap_ms"],
+        ),
         (lambda s: s.replace("delta_t = 30", 'delta_t = "thirty"'), ["[cot] delta_t", "integer", "thirty"]),
     ],
     ids=["unknown-key", "wrong-type"],

@@ -19,15 +19,15 @@ from _run_helpers import PIPELINE, copy_work, start_python, tree_bytes, two_epis
 from conftest import ROOT
 
 from annotator.config import load_pipeline
-from annotator.errors import ConfigError
+from annotator.errors import ConfigError, MissingExtraError
 from annotator.executors import RunOptions, RunResult, run_pipeline, status_report
 from annotator.validate import validate_shards
-from annotator.workdir import Workdir
 
 
 @pytest.fixture(scope="module")
-def template(staged_work: Callable[..., Path], sim_log: Callable[..., Path],
-             tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, tuple[Path, Path]]:
+def template(
+    staged_work: Callable[..., Path], sim_log: Callable[..., Path], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, tuple[Path, Path]]:
     return two_episode_template(staged_work, sim_log, tmp_path_factory.mktemp("run"))
 
 
@@ -40,7 +40,9 @@ def run(logs: tuple[Path, ...], work: Path, out: Path, pipeline: Path = PIPELINE
     return run_pipeline(RunOptions(logs=logs, work=work, out=out, **kw), load_pipeline(pipeline))  # type: ignore[arg-type]
 
 
-def test_local_run_then_rerun_skips_everything(template: tuple[Path, tuple[Path, Path]], tmp_path: Path) -> None:
+def test_local_run_then_rerun_skips_everything(
+    template: tuple[Path, tuple[Path, Path]], tmp_path: Path
+) -> None:
     tpl, logs = template
     work = copy_work(tpl, tmp_path / "W")
     res = run(logs, work, tmp_path / "S", workers=2)
@@ -49,7 +51,9 @@ def test_local_run_then_rerun_skips_everything(template: tuple[Path, tuple[Path,
         assert counts(res, s) == (0, 2, 0)
     assert counts(res, "cot") == (1, 1, 0)  # only v2's cot was missing
     assert res.shard_summary["episodes"] == 2 and validate_shards(tmp_path / "S").ok
-    eps = [json.loads(line)["episode"] for line in (tmp_path / "S/meta/episodes.jsonl").read_text().splitlines()]
+    eps = [
+        json.loads(line)["episode"] for line in (tmp_path / "S/meta/episodes.jsonl").read_text().splitlines()
+    ]
     assert eps == [p.stem for p in logs]
     # what the stages printed went to their logs, one per episode and stage
     assert "frames" in (work / "logs" / f"{logs[1].stem}.align.log").read_text()
@@ -63,8 +67,9 @@ def test_local_run_then_rerun_skips_everything(template: tuple[Path, tuple[Path,
     assert "done" in st.render() and "FAILED" not in st.render()
 
 
-def test_config_change_redoes_that_stage_and_later_ones(template: tuple[Path, tuple[Path, Path]],
-                                                        tmp_path: Path) -> None:
+def test_config_change_redoes_that_stage_and_later_ones(
+    template: tuple[Path, tuple[Path, Path]], tmp_path: Path
+) -> None:
     tpl, logs = template
     work = copy_work(tpl, tmp_path / "W")
     assert run(logs, work, tmp_path / "S", workers=1).ok
@@ -78,14 +83,19 @@ def test_config_change_redoes_that_stage_and_later_ones(template: tuple[Path, tu
     for s in ("ingest", "align", "graph"):
         assert counts(res, s) == (0, 2, 0)
     assert counts(res, "cot") == (2, 0, 0)
-    changed = [p.stem for p in logs if (work / "episodes" / p.stem / "cot" / "cot.parquet").read_bytes()
-               != cot_before[p.stem]]
+    changed = [
+        p.stem
+        for p in logs
+        if (work / "episodes" / p.stem / "cot" / "cot.parquet").read_bytes() != cot_before[p.stem]
+    ]
     assert changed, "another phrasing seed changed no CoT text at all"
 
     # back to the original config: the seed-7 output is not reused, cot is redone, identical to before
     res = run(logs, work, tmp_path / "S", workers=1)
     assert counts(res, "cot") == (2, 0, 0) and counts(res, "graph") == (0, 2, 0)
-    assert {p.stem: (work / "episodes" / p.stem / "cot" / "cot.parquet").read_bytes() for p in logs} == cot_before
+    assert {
+        p.stem: (work / "episodes" / p.stem / "cot" / "cot.parquet").read_bytes() for p in logs
+    } == cot_before
 
     # a [shard] change redoes no episode stage, only the shards
     toml.write_text(text.replace("[shard]\n", "[shard]\nzstd_level = 9\n"))
@@ -95,8 +105,9 @@ def test_config_change_redoes_that_stage_and_later_ones(template: tuple[Path, tu
     assert info["pipeline"]["config"]["shard"]["zstd_level"] == 9
 
 
-def test_failed_episode_does_not_stop_the_others(template: tuple[Path, tuple[Path, Path]], tmp_path: Path,
-                                                 sim_log: Callable[..., Path]) -> None:
+def test_failed_episode_does_not_stop_the_others(
+    template: tuple[Path, tuple[Path, Path]], tmp_path: Path, sim_log: Callable[..., Path]
+) -> None:
     tpl, logs = template
     work = copy_work(tpl, tmp_path / "W")
     empty = tmp_path / "empty.mcap"
@@ -104,9 +115,28 @@ def test_failed_episode_does_not_stop_the_others(template: tuple[Path, tuple[Pat
     text = tmp_path / "notes.mcap"
     text.write_text("not a log\n" * 50)
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    res = subprocess.run([sys.executable, "-m", "annotator.cli", "run", *map(str, logs), str(empty), str(text),
-                          "--pipeline", str(PIPELINE), "--work", str(work), "--out", str(tmp_path / "S")],
-                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "annotator.cli",
+            "run",
+            *map(str, logs),
+            str(empty),
+            str(text),
+            "--pipeline",
+            str(PIPELINE),
+            "--work",
+            str(work),
+            "--out",
+            str(tmp_path / "S"),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 2, res.stdout + res.stderr
     failed = [line for line in res.stdout.splitlines() if "FAILED" in line]
     assert len(failed) == 2 and str(empty) in failed[0] and str(text) in failed[1], res.stdout
@@ -115,8 +145,14 @@ def test_failed_episode_does_not_stop_the_others(template: tuple[Path, tuple[Pat
     info = json.loads((tmp_path / "S/meta/info.json").read_text())
     assert info["totals"]["episodes"] == 2
 
-    st = subprocess.run([sys.executable, "-m", "annotator.cli", "status", "--work", str(work)], cwd=ROOT, env=env,
-                        capture_output=True, text=True, timeout=120)
+    st = subprocess.run(
+        [sys.executable, "-m", "annotator.cli", "status", "--work", str(work)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert st.returncode == 0, st.stderr
     lines = [line for line in st.stdout.splitlines() if line.strip().startswith("FAILED")]
     assert len(lines) == 2
@@ -124,7 +160,12 @@ def test_failed_episode_does_not_stop_the_others(template: tuple[Path, tuple[Pat
     assert f"log: {work / 'logs' / 'empty.ingest.log'}" in lines[0]
     assert (work / "logs" / "empty.ingest.log").read_text().startswith("error: ")
     report = status_report(work)
-    assert report.table["empty"] == {"ingest": "failed", "align": "pending", "graph": "pending", "cot": "pending"}
+    assert report.table["empty"] == {
+        "ingest": "failed",
+        "align": "pending",
+        "graph": "pending",
+        "cot": "pending",
+    }
     assert report.counts()["cot"] == {"done": 2, "stale": 0, "failed": 0, "pending": 2}
 
     # --strict: no shards at all when an episode failed
@@ -165,8 +206,9 @@ run_pipeline(RunOptions(logs=tuple(map(Path, logs)), work=Path(work), out=Path(o
 """
 
 
-def test_resume_after_a_kill_redoes_only_the_unfinished_episode(template: tuple[Path, tuple[Path, Path]],
-                                                                tmp_path: Path) -> None:
+def test_resume_after_a_kill_redoes_only_the_unfinished_episode(
+    template: tuple[Path, tuple[Path, Path]], tmp_path: Path
+) -> None:
     tpl, logs = template
     v1, v2 = (p.stem for p in logs)
     work = copy_work(tpl, tmp_path / "W", drop=((v1, "cot"),))  # both episodes need their cot
@@ -232,15 +274,19 @@ def _flaky(attempts: Path) -> Callable[[Path, object, Path], object]:
 
 @pytest.mark.ray
 def test_ray_matches_local_and_retries_only_infrastructure_failures(
-        template: tuple[Path, tuple[Path, Path]], tmp_path: Path) -> None:
-    pytest.importorskip("ray")
+    template: tuple[Path, tuple[Path, Path]], tmp_path: Path
+) -> None:
     from annotator.executors import EpisodeOutcome, _run_ray, ray_init
 
-    tpl, logs = template
-    local = run(logs, copy_work(tpl, tmp_path / "WL"), tmp_path / "SL", executor="local", workers=2)
-    assert local.ok, local.render()
-    ray = ray_init(None, num_cpus=2)
     try:
+        ray = ray_init(None, num_cpus=2)  # sets Ray's environment before importing it
+    except MissingExtraError:
+        pytest.skip("the ray extra is not installed")
+
+    tpl, logs = template
+    try:
+        local = run(logs, copy_work(tpl, tmp_path / "WL"), tmp_path / "SL", executor="local", workers=2)
+        assert local.ok, local.render()
         res = run(logs, copy_work(tpl, tmp_path / "WR"), tmp_path / "SR", executor="ray", workers=2)
         assert res.ok, res.render()
         assert counts(res, "cot") == (1, 1, 0) and counts(res, "graph") == (0, 2, 0)
@@ -254,8 +300,14 @@ def test_ray_matches_local_and_retries_only_infrastructure_failures(
         work = copy_work(tpl, tmp_path / "WF")
         outcomes: list[EpisodeOutcome] = []
         opts = RunOptions(logs=(), work=work, out=tmp_path / "SF", executor="ray", workers=2, max_retries=1)
-        _run_ray([*logs, empty, doomed], load_pipeline(PIPELINE), opts, outcomes.append, lambda: None,
-                 fn=_flaky(tmp_path / "attempts"))  # type: ignore[arg-type]
+        _run_ray(
+            [*logs, empty, doomed],
+            load_pipeline(PIPELINE),
+            opts,
+            outcomes.append,
+            lambda: None,
+            fn=_flaky(tmp_path / "attempts"),
+        )  # type: ignore[arg-type]
     finally:
         ray.shutdown()
     by = {o.episode: o for o in outcomes}
@@ -265,3 +317,5 @@ def test_ray_matches_local_and_retries_only_infrastructure_failures(
     assert by[v1].ok and by[v2].ok and by[v2].stages["cot"] == "done"
     assert by["empty"].stages == {"ingest": "failed"} and "empty file" in by["empty"].reason  # not retried
     assert not by["doomed"].ok and "failed 2 times" in by["doomed"].reason and "\n" not in by["doomed"].reason
+    assert by["doomed"].stages == {"ingest": "failed"}
+    assert status_report(work).failures[("doomed", "ingest")] == by["doomed"].reason

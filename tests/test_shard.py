@@ -35,8 +35,9 @@ def shards(synth: Synthetic, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _table(shards: Path):  # type: ignore[no-untyped-def]
     info = json.loads((shards / "meta" / "info.json").read_text())
-    return pq.read_table([shards / f for f in info["files"]]) if len(info["files"]) > 1 else \
-        pq.read_table(shards / info["files"][0]), info
+    return pq.read_table([shards / f for f in info["files"]]) if len(info["files"]) > 1 else pq.read_table(
+        shards / info["files"][0]
+    ), info
 
 
 def test_rows_match_the_work_folder(synth: Synthetic, shards: Path) -> None:
@@ -97,13 +98,16 @@ def test_meta_info_stats_split(synth: Synthetic, shards: Path) -> None:
     state = np.asarray(t.column("observation.state").to_pylist(), np.float64)
     np.testing.assert_allclose(stats["observation.state"]["mean"], state.mean(0), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(stats["observation.state"]["std"], state.std(0), rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(stats["observation.state"]["q99"], np.quantile(state, 0.99, axis=0,
-                                                                            method="inverted_cdf"))
+    np.testing.assert_allclose(
+        stats["observation.state"]["q99"], np.quantile(state, 0.99, axis=0, method="inverted_cdf")
+    )
     act = np.asarray(t.column("action").to_pylist(), np.float64)
     pad = np.asarray(t.column("action_is_pad").to_pylist(), bool)
     valid = act[~pad]
     np.testing.assert_allclose(stats["action"]["mean"], valid.mean(0), rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(stats["action"]["q01"], np.quantile(valid, 0.01, axis=0, method="inverted_cdf"))
+    np.testing.assert_allclose(
+        stats["action"]["q01"], np.quantile(valid, 0.01, axis=0, method="inverted_cdf")
+    )
     assert stats["action"]["count"] == len(valid)
     split = json.loads((shards / "meta" / "split.json").read_text())
     assert sorted(split["train"] + split["validation"]) == [0, 1, 2] and len(split["validation"]) == 1
@@ -160,7 +164,7 @@ def test_sigkill_mid_write_leaves_nothing_complete(synth: Synthetic, tmp_path: P
     out = tmp_path / "S"
     code = f"""
 import os, signal, sys
-sys.path.insert(0, {str(ROOT / 'tests')!r})
+sys.path.insert(0, {str(ROOT / "tests")!r})
 import pyarrow.parquet as pq
 from annotator.workdir import Workdir
 from annotator.stages.shard import build_shards
@@ -211,9 +215,12 @@ def test_shard_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: 
     t = pq.read_table(tmp_path / "S" / "data" / "shard-00000.parquet")
     (ep,) = work.episodes()
     frames = pq.read_table(work.stage_dir(ep, "align") / "frames.parquet", columns=["frame_index", "state"])
-    by_frame = dict(zip(frames.column("frame_index").to_pylist(), frames.column("state").to_pylist(), strict=True))
-    for f, s in zip(t.column("frame_index").to_pylist()[:20], t.column("observation.state").to_pylist()[:20],
-                    strict=True):
+    by_frame = dict(
+        zip(frames.column("frame_index").to_pylist(), frames.column("state").to_pylist(), strict=True)
+    )
+    for f, s in zip(
+        t.column("frame_index").to_pylist()[:20], t.column("observation.state").to_pylist()[:20], strict=True
+    ):
         np.testing.assert_array_equal(np.float32(s), np.float32(by_frame[f]))
     assert os.path.getsize(tmp_path / "S" / "meta" / "stats.json") > 0
 
@@ -234,9 +241,13 @@ def test_simulated_images_null_exactly_where_align_paired_nothing(staged_work, t
         rows = frames.column(f"{cam}.rgb.row").to_pylist()
         unmatched = [rows[i] is None for i in kept]
         assert [v is None for v in t.column(f"observation.images.{cam}").to_pylist()] == unmatched
-        ingest = pq.read_table(work.stage_dir(ep, "ingest") / "streams" / f"{cam}.rgb.parquet", columns=["data"])
+        ingest = pq.read_table(
+            work.stage_dir(ep, "ingest") / "streams" / f"{cam}.rgb.parquet", columns=["data"]
+        )
         i = next(j for j, u in enumerate(unmatched) if not u)
-        assert t.column(f"observation.images.{cam}")[i].as_py() == ingest.column("data")[rows[kept[i]]].as_py()
+        assert (
+            t.column(f"observation.images.{cam}")[i].as_py() == ingest.column("data")[rows[kept[i]]].as_py()
+        )
     assert not any(v is None for v in t.column(f"observation.images.{cfg.align.reference}").to_pylist())
 
 

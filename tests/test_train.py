@@ -45,6 +45,7 @@ def _rows(shards: Path) -> list[dict[str, object]]:
 def test_flow_integration_recovers_the_chunk_under_the_papers_convention() -> None:
     torch.manual_seed(0)
     A = torch.randn(2, 5, 3)
+
     # the exact field of A^tau = tau*A + (1 - tau)*eps with target eps - A, for a known A
     def v(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         return (x - A) / (1 - tau)[:, None, None]
@@ -103,12 +104,18 @@ def test_dataset_streams_every_row_once_with_workers_and_normalises(shards: Path
     assert {r["episode_index"] for r in train.raw_rows()} == set(split["train"])
     stats = json.loads((shards / "meta" / "stats.json").read_text())
     first = rows[0]
-    sample = train.transform(next(ShardDataset(shards, DatasetOptions(split="all", shuffle_buffer=0)).raw_rows()))
+    sample = train.transform(
+        next(ShardDataset(shards, DatasetOptions(split="all", shuffle_buffer=0)).raw_rows())
+    )
     mean, std = np.asarray(stats["observation.state"]["mean"]), np.asarray(stats["observation.state"]["std"])
-    np.testing.assert_allclose(sample["state"].numpy() * std + mean, first["observation.state"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        sample["state"].numpy() * std + mean, first["observation.state"], rtol=1e-5, atol=1e-6
+    )
     assert sample["images"].shape == (3, 3, 48, 64) and sample["image_mask"].all()
     batch = collate([sample, train.transform(next(train.raw_rows()))])
-    assert batch["adj"].shape[1] == batch["node_mask"].shape[1] and torch.equal(batch["adj"], batch["adj"].transpose(1, 2))
+    assert batch["adj"].shape[1] == batch["node_mask"].shape[1] and torch.equal(
+        batch["adj"], batch["adj"].transpose(1, 2)
+    )
     assert (batch["cot_tgt"][0, : len(str(first["cot.text"]))] >= 0).all()
 
 
@@ -135,7 +142,9 @@ def test_cot_head_gets_no_gradient_when_every_sample_drops_it(shards: Path) -> N
     ds = ShardDataset(shards, DatasetOptions(split="all", image_size=(32, 24)))
     it = iter(ds)
     batch = collate([next(it) for _ in range(4)])
-    model = GraphCoTModel(ModelConfig(joints=6, horizon=8, cameras=3, image_size=(32, 24), d_model=32, patch=8))
+    model = GraphCoTModel(
+        ModelConfig(joints=6, horizon=8, cameras=3, image_size=(32, 24), d_model=32, patch=8)
+    )
     out = model.losses(batch, torch.ones(4, dtype=torch.bool), torch.rand(4), torch.randn(4, 8, 6))
     out["loss"].backward()
     assert model.cot_head.weight.grad is None and float(out["cot_applied"]) == 0.0
@@ -143,11 +152,13 @@ def test_cot_head_gets_no_gradient_when_every_sample_drops_it(shards: Path) -> N
     model.zero_grad(set_to_none=True)
     out = model.losses(batch, torch.zeros(4, dtype=torch.bool), torch.rand(4), torch.randn(4, 8, 6))
     out["loss"].backward()
-    assert model.cot_head.weight.grad is not None and float(out["cot"]) > 0
+    assert model.cot_head.weight.grad is not None and float(out["cot"].detach()) > 0
 
 
 def test_train_losses_fall_and_policy_infers(shards: Path, tmp_path: Path) -> None:
-    res = train_model(TrainOptions(shards=shards, out=tmp_path / "run", steps=200, cot_dropout=0.5, seed=0, **FAST))
+    res = train_model(
+        TrainOptions(shards=shards, out=tmp_path / "run", steps=200, cot_dropout=0.5, seed=0, **FAST)
+    )
     log = json.loads((tmp_path / "run" / "train_log.json").read_text())["steps"]
     assert len(log) == 200
     start_a = np.mean([s["action_loss"] for s in log[:5]])
@@ -189,7 +200,9 @@ def test_train_on_a_simulated_episode(staged_work, tmp_path: Path) -> None:  # t
 
     work = Workdir(staged_work("cot"))
     build_shards(work, work.load_pipeline(), work.episodes(), tmp_path / "S")
-    train_model(TrainOptions(shards=tmp_path / "S", out=tmp_path / "run", steps=150, cot_dropout=0.5, seed=0, **FAST))
+    train_model(
+        TrainOptions(shards=tmp_path / "S", out=tmp_path / "run", steps=150, cot_dropout=0.5, seed=0, **FAST)
+    )
     log = json.loads((tmp_path / "run" / "train_log.json").read_text())["steps"]
     start_a = np.mean([s["action_loss"] for s in log[:5]])
     end_a = np.mean([s["action_loss"] for s in log[-25:]])

@@ -311,6 +311,8 @@ def test_robot_model_is_posed_from_joint_states(tmp_path: Path) -> None:
 
 
 def test_options_are_checked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import socket
+
     with pytest.raises(ViewError, match="exactly one of --work"):
         ViewOptions()
     with pytest.raises(ViewError, match="exactly one of --work"):
@@ -324,6 +326,13 @@ def test_options_are_checked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     assert ViewOptions(work=tmp_path, memory_limit="75%").memory_limit == "75%"
     with pytest.raises(AnnotatorError, match="not a work folder"):
         view_episode(ViewOptions(work=tmp_path, save=tmp_path / "x.rrd"))
+    with socket.socket() as s:  # a port nothing listens at: refused at once instead of hanging
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    with pytest.raises(ViewError, match="nothing listens"):
+        view_episode(ViewOptions(work=tmp_path, connect=f"rerun+http://127.0.0.1:{free}/proxy"))
+    with pytest.raises(ViewError, match="not a Rerun URL"):
+        view_episode(ViewOptions(work=tmp_path, connect="http://127.0.0.1:9876"))
     # spawning on a machine without a display says what to do instead
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

@@ -66,11 +66,13 @@ def extrinsics_column(camera: str) -> str:
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a unit quaternion (x, y, z, w)."""
     x, y, z, w = (np.asarray(q, dtype=np.float64) / np.linalg.norm(q)).tolist()
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def static_mount(tf_static: list[dict[str, Any]], frame: str, base_frame: str) -> dict[str, Any]:
@@ -156,7 +158,9 @@ def merge_moments(parts: list[dict[str, Any]]) -> dict[str, Any]:
 def merged_stats(per_episode: list[dict[str, Any]], values: list[WeightedValues]) -> dict[str, Any]:
     """Moments merged from the episodes; quantiles exact over all rows (weighted inverted CDF)."""
     merged = merge_moments(per_episode)
-    allv = WeightedValues(np.concatenate([v.values for v in values]), np.concatenate([v.weights for v in values]))
+    allv = WeightedValues(
+        np.concatenate([v.values for v in values]), np.concatenate([v.weights for v in values])
+    )
     exact = weighted_stats(allv)
     for key in QUANTILES:
         merged[key] = exact[key]
@@ -183,8 +187,10 @@ class RowFetcher:
         valid = rows >= 0
         if np.any(rows[valid] >= self.num_rows):
             bad = int(rows[valid].max())
-            raise WorkdirError(f"{self.path}: row {bad} is referenced by align/frames.parquet but the table has "
-                               f"{self.num_rows} rows; rerun 'annotate align --force'")
+            raise WorkdirError(
+                f"{self.path}: row {bad} is referenced by align/frames.parquet but the table has "
+                f"{self.num_rows} rows; rerun 'annotate align --force'"
+            )
         groups = sorted(set(np.searchsorted(self.starts, rows[valid], side="right").tolist()))
         groups = [g - 1 for g in groups]
         for g in list(self._cache):
@@ -210,7 +216,9 @@ class RowFetcher:
 # ------------------------------------------------------------------------------------------ depth
 
 
-def depth_to_mm(data: bytes, encoding: str, width: int, height: int, step: int, depth_scale: float) -> np.ndarray:
+def depth_to_mm(
+    data: bytes, encoding: str, width: int, height: int, step: int, depth_scale: float
+) -> np.ndarray:
     """A raw depth payload (16UC1/mono16 in units of ``depth_scale`` m, or 32FC1 metres) as uint16 mm."""
     enc = encoding.lower()
     if enc == "32fc1":
@@ -284,7 +292,9 @@ def plan_cameras(work: Workdir, cfg: PipelineConfig, episodes: list[str]) -> lis
         for ep in episodes:
             rgb = _stream_path(work, ep, f"{name}.rgb")
             if not rgb.is_file():
-                raise WorkdirError(f"{rgb}: missing; camera '{name}' ({cam.rgb}) was not ingested for episode '{ep}'")
+                raise WorkdirError(
+                    f"{rgb}: missing; camera '{name}' ({cam.rgb}) was not ingested for episode '{ep}'"
+                )
             first = _first_row(rgb, ["encoding", "width", "height"])
             rgb_key = (first["encoding"].lower(), first["width"], first["height"]) if first else None
             depth_key: tuple[Any, ...] | None = None
@@ -298,40 +308,73 @@ def plan_cameras(work: Workdir, cfg: PipelineConfig, episodes: list[str]) -> lis
                     elif enc == "png" or PNG_MAGIC in d["data"][:64]:
                         depth_key = (DEPTH_PNG, d["height"], d["width"])
                     else:
-                        raise SchemaError(f"{dpath}: depth encoding '{d['encoding']}' of camera '{name}' is not "
-                                          "supported (16UC1, mono16, 32FC1 or PNG)")
+                        raise SchemaError(
+                            f"{dpath}: depth encoding '{d['encoding']}' of camera '{name}' is not "
+                            "supported (16UC1, mono16, 32FC1 or PNG)"
+                        )
             for key, val in (("rgb", rgb_key), ("depth", depth_key)):
                 if val is None:
                     continue
                 if key in seen and seen[key] != val:
-                    raise SchemaError(f"{_stream_path(work, ep, name + '.' + key)}: camera '{name}' {key} is {val} "
-                                      f"but an earlier episode had {seen[key]}; shard episodes of one setup together")
+                    raise SchemaError(
+                        f"{_stream_path(work, ep, name + '.' + key)}: camera '{name}' {key} is {val} "
+                        f"but an earlier episode had {seen[key]}; shard episodes of one setup together"
+                    )
                 seen.setdefault(key, val)
         if "rgb" not in seen:
             raise WorkdirError(f"camera '{name}' has no images in any episode; check [cameras.{name}] rgb")
         enc, w, h = seen["rgb"]
         rgb_encoding = enc if enc in PASSTHROUGH_RGB else "jpeg"
         dk = seen.get("depth")
-        plans.append(CameraPlan(
-            name=name, rgb_stream=f"{name}.rgb", depth_stream=f"{name}.depth" if dk else "",
-            rgb_encoding="jpeg" if rgb_encoding == "jpg" else rgb_encoding, width=int(w), height=int(h),
-            depth_encoding=dk[0] if dk else "", depth_shape=(int(dk[1]), int(dk[2])) if dk else None,
-            depth_scale=cfg.cameras[name].depth_scale,
-        ))
+        plans.append(
+            CameraPlan(
+                name=name,
+                rgb_stream=f"{name}.rgb",
+                depth_stream=f"{name}.depth" if dk else "",
+                rgb_encoding="jpeg" if rgb_encoding == "jpg" else rgb_encoding,
+                width=int(w),
+                height=int(h),
+                depth_encoding=dk[0] if dk else "",
+                depth_shape=(int(dk[1]), int(dk[2])) if dk else None,
+                depth_scale=cfg.cameras[name].depth_scale,
+            )
+        )
     return plans
 
 
 def shard_schema(cfg: PipelineConfig, cameras: list[CameraPlan], pipeline_hash: str) -> pa.Schema:
     extra = []
     for c in cameras:
-        extra.append(pa.field(image_column(c.name), pa.binary(), nullable=True, metadata={
-            "encoding": c.rgb_encoding, "shape": json.dumps([c.height, c.width, 3])}))
+        extra.append(
+            pa.field(
+                image_column(c.name),
+                pa.binary(),
+                nullable=True,
+                metadata={"encoding": c.rgb_encoding, "shape": json.dumps([c.height, c.width, 3])},
+            )
+        )
         if c.depth_encoding:
-            extra.append(pa.field(depth_column(c.name), pa.binary(), nullable=True, metadata={
-                "encoding": c.depth_encoding, "dtype": "uint16", "unit": "mm",
-                "shape": json.dumps(list(c.depth_shape or ()))}))
-        extra.append(pa.field(extrinsics_column(c.name), pa.list_(pa.float64(), 16), nullable=True,
-                              metadata={"meaning": "T_base_cam, row-major 4x4"}))
+            extra.append(
+                pa.field(
+                    depth_column(c.name),
+                    pa.binary(),
+                    nullable=True,
+                    metadata={
+                        "encoding": c.depth_encoding,
+                        "dtype": "uint16",
+                        "unit": "mm",
+                        "shape": json.dumps(list(c.depth_shape or ())),
+                    },
+                )
+            )
+        extra.append(
+            pa.field(
+                extrinsics_column(c.name),
+                pa.list_(pa.float64(), 16),
+                nullable=True,
+                metadata={"meaning": "T_base_cam, row-major 4x4"},
+            )
+        )
     base = schemas.schema(SCHEMA_NAME, extra)
     meta = dict(base.metadata or {})
     meta[ANNOTATOR_VERSION_KEY] = annotator.__version__.encode()
@@ -349,8 +392,12 @@ def _leaf_paths(schema: pa.Schema) -> list[str]:
 def _writer_options(schema: pa.Schema, cfg: PipelineConfig) -> dict[str, Any]:
     """zstd everywhere except the JPEG/PNG columns (they do not compress further)."""
     encoded = {f.name for f in schema if f.name.startswith("observation.images.")}
-    encoded |= {f.name for f in schema if f.name.startswith("observation.depth.")
-                and (f.metadata or {}).get(b"encoding") == DEPTH_PNG.encode()}
+    encoded |= {
+        f.name
+        for f in schema
+        if f.name.startswith("observation.depth.")
+        and (f.metadata or {}).get(b"encoding") == DEPTH_PNG.encode()
+    }
     compression = {p: ("none" if p in encoded else "zstd") for p in _leaf_paths(schema)}
     return {
         "compression": compression,
@@ -379,9 +426,13 @@ def _matrix(col: pa.ChunkedArray, width: int) -> np.ndarray:
     arr = col.combine_chunks()
     lengths = pc.fill_null(pc.list_value_length(arr), -1).to_numpy()
     if arr.null_count == 0 and np.all(lengths == width):
-        return np.asarray(pc.list_flatten(arr).to_numpy(zero_copy_only=False), np.float64).reshape(len(arr), width)
-    return np.asarray([v if v is not None and len(v) == width else [np.nan] * width for v in arr.to_pylist()],
-                      dtype=np.float64).reshape(len(arr), width)
+        return np.asarray(pc.list_flatten(arr).to_numpy(zero_copy_only=False), np.float64).reshape(
+            len(arr), width
+        )
+    return np.asarray(
+        [v if v is not None and len(v) == width else [np.nan] * width for v in arr.to_pylist()],
+        dtype=np.float64,
+    ).reshape(len(arr), width)
 
 
 def _forward_fill(values: np.ndarray, valid: np.ndarray, initial: np.ndarray) -> np.ndarray:
@@ -392,8 +443,9 @@ def _forward_fill(values: np.ndarray, valid: np.ndarray, initial: np.ndarray) ->
     return out
 
 
-def action_chunks(commands: np.ndarray, valid: np.ndarray, positions: np.ndarray, horizon: int,
-                  initial: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def action_chunks(
+    commands: np.ndarray, valid: np.ndarray, positions: np.ndarray, horizon: int, initial: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Chunks a_{t+1..t+H} for frame positions ``positions``: values [R, H, J] and is_pad [R, H].
 
     A step past the episode end or with an invalid command is padding and repeats the last valid command.
@@ -406,8 +458,14 @@ def action_chunks(commands: np.ndarray, valid: np.ndarray, positions: np.ndarray
     return filled[clipped], is_pad
 
 
-def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan], rec: EpisodeRecord,
-                    task_index: int, schema: pa.Schema) -> Iterator[pa.Table]:
+def _episode_tables(
+    work: Workdir,
+    cfg: PipelineConfig,
+    cameras: list[CameraPlan],
+    rec: EpisodeRecord,
+    task_index: int,
+    schema: pa.Schema,
+) -> Iterator[pa.Table]:
     """The episode's rows as tables of at most ``row_group_rows`` rows (bounded memory)."""
     ep = rec.episode
     frames_path = work.require(ep, "align") / "frames.parquet"
@@ -416,9 +474,9 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
     fschema = pq.read_schema(frames_path)
     wanted = ["frame_index", "stamp_ns", "state", "state.valid", "command", "command.valid"]
     for c in cameras:
-        for st in (c.rgb_stream, c.depth_stream):
-            if st:
-                wanted += [f"{st}.row", f"{st}.valid"]
+        for stream in (c.rgb_stream, c.depth_stream):
+            if stream:
+                wanted += [f"{stream}.row", f"{stream}.valid"]
     frames = pq.read_table(frames_path, columns=[c for c in wanted if c in fschema.names])
     graph = pq.read_table(graph_path)
     cot = pq.read_table(cot_path, columns=["frame_index", "text", "json"])
@@ -428,8 +486,10 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
     state_col = _col(frames, "state", frames_path)
     widths = set(pc.list_value_length(state_col.combine_chunks()).drop_null().to_pylist())
     if widths - {len(cfg.robot.joints)}:
-        raise SchemaError(f"{frames_path}: column 'state' has {sorted(widths)[-1]} joints, [robot] joints lists "
-                          f"{len(cfg.robot.joints)}; rerun 'annotate align --work {work.root} --force'")
+        raise SchemaError(
+            f"{frames_path}: column 'state' has {sorted(widths)[-1]} joints, [robot] joints lists "
+            f"{len(cfg.robot.joints)}; rerun 'annotate align --work {work.root} --force'"
+        )
     state = _matrix(state_col, len(cfg.robot.joints))
     state_valid = _col(frames, "state.valid", frames_path).to_numpy(zero_copy_only=False).astype(bool)
     n_frames = len(frame_index)
@@ -449,22 +509,28 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
     in_graph = np.array([int(f) in gpos for f in frame_index])
     in_cot = np.array([int(f) in cpos for f in frame_index])
     keep = state_valid & in_graph & in_cot
-    rec.frames_dropped = {"state_invalid": int((~state_valid).sum()), "no_graph": int((~in_graph).sum()),
-                          "no_cot": int((~in_cot).sum())}
+    rec.frames_dropped = {
+        "state_invalid": int((~state_valid).sum()),
+        "no_graph": int((~in_graph).sum()),
+        "no_cot": int((~in_cot).sum()),
+    }
     positions = np.flatnonzero(keep)
     if len(positions) == 0:
         raise WorkdirError(f"{frames_path}: episode '{ep}' has no frame with a valid state, graph and CoT")
     if np.any(np.diff(stamp[positions]) <= 0):
-        raise WorkdirError(f"{frames_path}: reference stamps of episode '{ep}' are not strictly increasing; "
-                           "rerun 'annotate align --force'")
+        raise WorkdirError(
+            f"{frames_path}: reference stamps of episode '{ep}' are not strictly increasing; "
+            "rerun 'annotate align --force'"
+        )
     H = cfg.action_horizon
     initial = state[positions[0]]
     actions, is_pad = action_chunks(cmd, cmd_valid, positions, H, initial)
     rec.length = len(positions)
 
     # Statistics inputs: state per row; action per (frame, joint) weighted by non-pad chunk entries.
-    rec.state_values = WeightedValues(state[positions].astype(np.float32).astype(np.float64),
-                                      np.ones(len(positions), dtype=np.int64))
+    rec.state_values = WeightedValues(
+        state[positions].astype(np.float32).astype(np.float64), np.ones(len(positions), dtype=np.int64)
+    )
     chunk_pos = (positions[:, None] + np.arange(1, H + 1)[None, :])[~is_pad]
     weights = np.bincount(chunk_pos, minlength=n_frames).astype(np.int64)
     filled = _forward_fill(cmd, cmd_valid, initial)
@@ -487,7 +553,7 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
 
     step = max(1, cfg.shard.row_group_rows)
     for lo in range(0, len(positions), step):
-        sl = positions[lo:lo + step]
+        sl = positions[lo : lo + step]
         n = len(sl)
         cols: dict[str, pa.Array | pa.ChunkedArray] = {}
         cols["episode_index"] = pa.array(np.full(n, rec.index, dtype=np.int64))
@@ -500,23 +566,35 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
         J = state.shape[1]
         st = state[sl].astype(np.float32)
         cols["observation.state"] = pa.ListArray.from_arrays(
-            pa.array(np.arange(0, (n + 1) * J, J, dtype=np.int32)), pa.array(st.reshape(-1)))
-        act = actions[lo:lo + n].astype(np.float32)
-        inner = pa.ListArray.from_arrays(pa.array(np.arange(0, (n * H + 1) * J, J, dtype=np.int32)),
-                                         pa.array(act.reshape(-1)))
-        cols["action"] = pa.ListArray.from_arrays(pa.array(np.arange(0, (n + 1) * H, H, dtype=np.int32)), inner)
-        cols["action_is_pad"] = pa.ListArray.from_arrays(pa.array(np.arange(0, (n + 1) * H, H, dtype=np.int32)),
-                                                         pa.array(is_pad[lo:lo + n].reshape(-1)))
+            pa.array(np.arange(0, (n + 1) * J, J, dtype=np.int32)), pa.array(st.reshape(-1))
+        )
+        act = actions[lo : lo + n].astype(np.float32)
+        inner = pa.ListArray.from_arrays(
+            pa.array(np.arange(0, (n * H + 1) * J, J, dtype=np.int32)), pa.array(act.reshape(-1))
+        )
+        cols["action"] = pa.ListArray.from_arrays(
+            pa.array(np.arange(0, (n + 1) * H, H, dtype=np.int32)), inner
+        )
+        cols["action_is_pad"] = pa.ListArray.from_arrays(
+            pa.array(np.arange(0, (n + 1) * H, H, dtype=np.int32)), pa.array(is_pad[lo : lo + n].reshape(-1))
+        )
         g = graph_rows.slice(lo, n)
-        for src, dst in (("node_positions", "graph.node_positions"), ("node_types", "graph.node_types"),
-                         ("node_labels", "graph.node_labels"), ("edge_index", "graph.edge_index"),
-                         ("node_valid", "graph.node_valid"), ("detections", "detections")):
+        for src, dst in (
+            ("node_positions", "graph.node_positions"),
+            ("node_types", "graph.node_types"),
+            ("node_labels", "graph.node_labels"),
+            ("edge_index", "graph.edge_index"),
+            ("node_valid", "graph.node_valid"),
+            ("detections", "detections"),
+        ):
             col = _col(g, src, graph_path)
             try:
                 cols[dst] = col.cast(schema.field(dst).type)
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as err:
-                raise SchemaError(f"{graph_path}: column '{src}' ({col.type}) cannot become shard column '{dst}' "
-                                  f"({schema.field(dst).type}): {err}") from err
+                raise SchemaError(
+                    f"{graph_path}: column '{src}' ({col.type}) cannot become shard column '{dst}' "
+                    f"({schema.field(dst).type}): {err}"
+                ) from err
         c_sl = cot_rows.slice(lo, n)
         cols["cot.text"] = c_sl.column("text")
         cols["cot.json"] = c_sl.column("json")
@@ -525,8 +603,9 @@ def _episode_tables(work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan
             cols[image_column(c.name)] = _images(fetchers[c.rgb_stream], frames, f"{c.rgb_stream}.row", sl, c)
             if c.depth_encoding:
                 f = fetchers.get(c.depth_stream)
-                cols[depth_column(c.name)] = (_depth(f, frames, f"{c.depth_stream}.row", sl, c) if f
-                                              else pa.nulls(n, pa.binary()))
+                cols[depth_column(c.name)] = (
+                    _depth(f, frames, f"{c.depth_stream}.row", sl, c) if f else pa.nulls(n, pa.binary())
+                )
             ext = []
             for p in poses:
                 m = next((q["T_base_cam"] for q in (p or []) if q["camera"] == c.name), None)
@@ -544,7 +623,9 @@ def _rows(frames: pa.Table, column: str, sl: np.ndarray) -> np.ndarray:
     rows = np.array(pc.fill_null(arr, -1).to_numpy(), dtype=np.int64)
     valid_col = column[: -len(".row")] + ".valid"
     if valid_col in frames.schema.names:
-        valid = pc.fill_null(frames.column(valid_col).take(pa.array(sl)), False).to_numpy(zero_copy_only=False)
+        valid = pc.fill_null(frames.column(valid_col).take(pa.array(sl)), False).to_numpy(
+            zero_copy_only=False
+        )
         rows[~np.asarray(valid, dtype=bool)] = -1
     return rows
 
@@ -573,13 +654,16 @@ def _encode_raw_rgb(cv2: Any, r: dict[str, Any], where: Path) -> bytes:
     h, w, step = r["height"], r["width"], r["step"]
     ch = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}.get(enc)
     if ch is None:
-        raise SchemaError(f"{where}: image encoding '{r['encoding']}' is not supported (jpeg, png, rgb8, bgr8, mono8)")
+        raise SchemaError(
+            f"{where}: image encoding '{r['encoding']}' is not supported (jpeg, png, rgb8, bgr8, mono8)"
+        )
     flat = np.frombuffer(r["data"], dtype=np.uint8, count=h * (step or w * ch)).reshape(h, step or w * ch)
     img = flat[:, : w * ch].reshape(h, w, ch)
     if enc in ("rgb8", "rgba8"):
         img = img[..., 2::-1] if ch >= 3 else img
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., :3] if ch >= 3 else img),
-                           [cv2.IMWRITE_JPEG_QUALITY, 95])
+    ok, buf = cv2.imencode(
+        ".jpg", np.ascontiguousarray(img[..., :3] if ch >= 3 else img), [cv2.IMWRITE_JPEG_QUALITY, 95]
+    )
     if not ok:
         raise SchemaError(f"{where}: could not JPEG-encode a {enc} image")
     return bytes(buf)
@@ -597,8 +681,10 @@ def _depth(fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, c
         else:
             mm = depth_to_mm(r["data"], r["encoding"], r["width"], r["height"], r["step"], cam.depth_scale)
             if cam.depth_shape and mm.shape != cam.depth_shape:
-                raise SchemaError(f"{fetcher.path}: a depth frame of camera '{cam.name}' is {mm.shape}, the episode's "
-                                  f"first is {cam.depth_shape}")
+                raise SchemaError(
+                    f"{fetcher.path}: a depth frame of camera '{cam.name}' is {mm.shape}, the episode's "
+                    f"first is {cam.depth_shape}"
+                )
             out.append(mm.tobytes())
     return pa.array(out, type=pa.binary())
 
@@ -650,13 +736,28 @@ def _features(cfg: PipelineConfig, cameras: list[CameraPlan]) -> dict[str, Any]:
         "cot.json": {"dtype": "string", "shape": [1], "names": None},
     }
     for c in cameras:
-        feats[image_column(c.name)] = {"dtype": "image", "encoding": c.rgb_encoding, "shape": [c.height, c.width, 3],
-                                       "names": ["height", "width", "channel"], "nullable": True}
+        feats[image_column(c.name)] = {
+            "dtype": "image",
+            "encoding": c.rgb_encoding,
+            "shape": [c.height, c.width, 3],
+            "names": ["height", "width", "channel"],
+            "nullable": True,
+        }
         if c.depth_encoding:
-            feats[depth_column(c.name)] = {"dtype": "uint16", "encoding": c.depth_encoding, "unit": "mm",
-                                           "shape": list(c.depth_shape or ()), "names": ["height", "width"],
-                                           "nullable": True}
-        feats[extrinsics_column(c.name)] = {"dtype": "float64", "shape": [4, 4], "names": None, "nullable": True}
+            feats[depth_column(c.name)] = {
+                "dtype": "uint16",
+                "encoding": c.depth_encoding,
+                "unit": "mm",
+                "shape": list(c.depth_shape or ()),
+                "names": ["height", "width"],
+                "nullable": True,
+            }
+        feats[extrinsics_column(c.name)] = {
+            "dtype": "float64",
+            "shape": [4, 4],
+            "names": None,
+            "nullable": True,
+        }
     return feats
 
 
@@ -673,13 +774,29 @@ def _camera_meta(work: Workdir, cfg: PipelineConfig, ep: str, cameras: list[Came
             fx, fy, cx, cy = cam.intrinsics
             K = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
         out[c.name] = {
-            "frame": cam.frame, "width": c.width, "height": c.height, "K": K, "D": ci.get("D", []),
-            "distortion_model": ci.get("distortion_model", ""), "rgb_encoding": c.rgb_encoding,
-            "depth": ({"encoding": c.depth_encoding, "shape": list(c.depth_shape or ()), "dtype": "uint16",
-                       "unit": "mm"} if c.depth_encoding else None),
+            "frame": cam.frame,
+            "width": c.width,
+            "height": c.height,
+            "K": K,
+            "D": ci.get("D", []),
+            "distortion_model": ci.get("distortion_model", ""),
+            "rgb_encoding": c.rgb_encoding,
+            "depth": (
+                {
+                    "encoding": c.depth_encoding,
+                    "shape": list(c.depth_shape or ()),
+                    "dtype": "uint16",
+                    "unit": "mm",
+                }
+                if c.depth_encoding
+                else None
+            ),
             "extrinsics": static_mount(tf, cam.frame, cfg.robot.base_frame),
-            "columns": {"image": image_column(c.name), "extrinsics": extrinsics_column(c.name),
-                        **({"depth": depth_column(c.name)} if c.depth_encoding else {})},
+            "columns": {
+                "image": image_column(c.name),
+                "extrinsics": extrinsics_column(c.name),
+                **({"depth": depth_column(c.name)} if c.depth_encoding else {}),
+            },
         }
     return out
 
@@ -705,7 +822,9 @@ def build_shards(work: Workdir, cfg: PipelineConfig, episodes: list[str], out: P
     for ep in episodes:
         for stage in ("ingest", "align", "graph", "cot"):
             work.require(ep, stage)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "meta" / "info.json").is_file())):
+    if out.exists() and (
+        not out.is_dir() or (any(out.iterdir()) and not (out / "meta" / "info.json").is_file())
+    ):
         raise WorkdirError(f"{out}: exists and is not a shard folder; choose another --out or remove it")
 
     cameras = plan_cameras(work, cfg, episodes)
@@ -717,9 +836,16 @@ def build_shards(work: Workdir, cfg: PipelineConfig, episodes: list[str], out: P
     for i, ep in enumerate(episodes):
         md = read_json(work.stage_dir(ep, "ingest") / "metadata.json")
         sim = md.get("sim") or {}
-        records.append(EpisodeRecord(episode=ep, index=i, source_log=str(md.get("source_log", "")),
-                                     task=_instruction(cfg, md), task_name=str(sim.get("task", cfg.name)),
-                                     variant=sim.get("variant")))
+        records.append(
+            EpisodeRecord(
+                episode=ep,
+                index=i,
+                source_log=str(md.get("source_log", "")),
+                task=_instruction(cfg, md),
+                task_name=str(sim.get("task", cfg.name)),
+                variant=sim.get("variant"),
+            )
+        )
     tasks = sorted({r.task for r in records})
 
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
@@ -756,12 +882,25 @@ def build_shards(work: Workdir, cfg: PipelineConfig, episodes: list[str], out: P
     os.replace(tmp, out)
     shutil.rmtree(old, ignore_errors=True)
     size = sum((out / f).stat().st_size for f in shard_files)
-    return {"episodes": len(records), "frames": row, "shards": len(shard_files), "mb": round(size / 1e6, 3),
-            "out": str(out)}
+    return {
+        "episodes": len(records),
+        "frames": row,
+        "shards": len(shard_files),
+        "mb": round(size / 1e6, 3),
+        "out": str(out),
+    }
 
 
-def _write_meta(tmp: Path, work: Workdir, cfg: PipelineConfig, cameras: list[CameraPlan],
-                records: list[EpisodeRecord], tasks: list[str], shard_files: list[str], pipeline_hash: str) -> None:
+def _write_meta(
+    tmp: Path,
+    work: Workdir,
+    cfg: PipelineConfig,
+    cameras: list[CameraPlan],
+    records: list[EpisodeRecord],
+    tasks: list[str],
+    shard_files: list[str],
+    pipeline_hash: str,
+) -> None:
     per_ep = []
     ep_rows = []
     for r in records:
@@ -770,21 +909,39 @@ def _write_meta(tmp: Path, work: Workdir, cfg: PipelineConfig, cameras: list[Cam
         per_ep.append(s)
         ep_rows.append({"episode_index": r.index, "stats": s})
     stats = {
-        key: merged_stats([p[key] for p in per_ep],
-                          [(r.state_values if key == "observation.state" else r.action_values)  # type: ignore[misc]
-                           for r in records])
+        key: merged_stats(
+            [p[key] for p in per_ep],
+            [
+                (r.state_values if key == "observation.state" else r.action_values)  # type: ignore[misc]
+                for r in records
+            ],
+        )
         for key in ("observation.state", "action")
     }
     split = split_episodes([r.episode for r in records], cfg.shard.val_fraction)
-    episodes = [{
-        "episode_index": r.index, "episode": r.episode, "source_log": r.source_log, "task": r.task,
-        "task_index": tasks.index(r.task), "task_name": r.task_name, "variant": r.variant, "length": r.length,
-        "row_start": r.row_start, "row_end": r.row_start + r.length, "shard": r.shard,
-        "frames_total": r.frames_total, "frames_dropped": r.frames_dropped,
-        "split": "validation" if r.index in split["validation"] else "train",
-    } for r in records]
+    episodes = [
+        {
+            "episode_index": r.index,
+            "episode": r.episode,
+            "source_log": r.source_log,
+            "task": r.task,
+            "task_index": tasks.index(r.task),
+            "task_name": r.task_name,
+            "variant": r.variant,
+            "length": r.length,
+            "row_start": r.row_start,
+            "row_end": r.row_start + r.length,
+            "shard": r.shard,
+            "frames_total": r.frames_total,
+            "frames_dropped": r.frames_dropped,
+            "split": "validation" if r.index in split["validation"] else "train",
+        }
+        for r in records
+    ]
     # fps from the median reference-frame period of the first episode
-    frames = pq.read_table(work.stage_dir(records[0].episode, "align") / "frames.parquet", columns=["stamp_ns"])
+    frames = pq.read_table(
+        work.stage_dir(records[0].episode, "align") / "frames.parquet", columns=["stamp_ns"]
+    )
     st = frames.column("stamp_ns").to_numpy()
     fps = round(1e9 / float(np.median(np.diff(st))), 3) if len(st) > 1 else 0.0
     urdf = cfg.robot.urdf
@@ -796,26 +953,45 @@ def _write_meta(tmp: Path, work: Workdir, cfg: PipelineConfig, cameras: list[Cam
         "row_group_rows": cfg.shard.row_group_rows,
         "features": _features(cfg, cameras),
         "cameras": _camera_meta(work, cfg, records[0].episode, cameras),
-        "robot": {"name": _robot_name(cfg), "urdf": urdf.name, "urdf_sha256_16": file_hash(urdf) if urdf.is_file() else "",
-                  "base_frame": cfg.robot.base_frame, "joints": list(cfg.robot.joints),
-                  "end_effectors": list(cfg.robot.end_effectors)},
+        "robot": {
+            "name": _robot_name(cfg),
+            "urdf": urdf.name,
+            "urdf_sha256_16": file_hash(urdf) if urdf.is_file() else "",
+            "base_frame": cfg.robot.base_frame,
+            "joints": list(cfg.robot.joints),
+            "end_effectors": list(cfg.robot.end_effectors),
+        },
         "pipeline": {"name": cfg.name, "hash": pipeline_hash, "config": cfg.to_dict()},
         "tasks": tasks,
         "files": shard_files,
-        "stats": {"file": "meta/stats.json", "quantiles": "exact over all rows (weighted inverted CDF)",
-                  "moments": "per episode, merged"},
-        "totals": {"episodes": len(records), "frames": sum(r.length for r in records), "shards": len(shard_files),
-                   "tasks": len(tasks), "train_episodes": len(split["train"]),
-                   "validation_episodes": len(split["validation"])},
+        "stats": {
+            "file": "meta/stats.json",
+            "quantiles": "exact over all rows (weighted inverted CDF)",
+            "moments": "per episode, merged",
+        },
+        "totals": {
+            "episodes": len(records),
+            "frames": sum(r.length for r in records),
+            "shards": len(shard_files),
+            "tasks": len(tasks),
+            "train_episodes": len(split["train"]),
+            "validation_episodes": len(split["validation"]),
+        },
     }
     meta = tmp / "meta"
     _write(meta / "episodes.jsonl", _jsonl(episodes))
     _write(meta / "episodes_stats.jsonl", _jsonl(ep_rows))
     _write(meta / "stats.json", dumps_json(stats))
-    _write(meta / "split.json", dumps_json({
-        "train": split["train"], "validation": split["validation"],
-        "train_episodes": [records[i].episode for i in split["train"]],
-        "validation_episodes": [records[i].episode for i in split["validation"]],
-        "rule": f"validation = the ceil({cfg.shard.val_fraction}*n) episodes with the smallest sha256(episode id)",
-    }))
+    _write(
+        meta / "split.json",
+        dumps_json(
+            {
+                "train": split["train"],
+                "validation": split["validation"],
+                "train_episodes": [records[i].episode for i in split["train"]],
+                "validation_episodes": [records[i].episode for i in split["validation"]],
+                "rule": f"validation = the ceil({cfg.shard.val_fraction}*n) episodes with the smallest sha256(episode id)",
+            }
+        ),
+    )
     _write(meta / "info.json", dumps_json(info))  # written last

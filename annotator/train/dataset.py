@@ -45,16 +45,26 @@ class Normalizer:
     @classmethod
     def from_stats(cls, stats: dict[str, Any]) -> Normalizer:
         s, a = stats["observation.state"], stats["action"]
-        return cls(np.asarray(s["mean"], np.float32), np.asarray(s["std"], np.float32),
-                   np.asarray(a["mean"], np.float32), np.asarray(a["std"], np.float32))
+        return cls(
+            np.asarray(s["mean"], np.float32),
+            np.asarray(s["std"], np.float32),
+            np.asarray(a["mean"], np.float32),
+            np.asarray(a["std"], np.float32),
+        )
 
     def to_dict(self) -> dict[str, list[float]]:
-        return {"state_mean": self.state_mean.tolist(), "state_std": self.state_std.tolist(),
-                "action_mean": self.action_mean.tolist(), "action_std": self.action_std.tolist()}
+        return {
+            "state_mean": self.state_mean.tolist(),
+            "state_std": self.state_std.tolist(),
+            "action_mean": self.action_mean.tolist(),
+            "action_std": self.action_std.tolist(),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, list[float]]) -> Normalizer:
-        a = {k: np.asarray(d[k], np.float32) for k in ("state_mean", "state_std", "action_mean", "action_std")}
+        a = {
+            k: np.asarray(d[k], np.float32) for k in ("state_mean", "state_std", "action_mean", "action_std")
+        }
         return cls(a["state_mean"], a["state_std"], a["action_mean"], a["action_std"])
 
     def state(self, x: np.ndarray) -> np.ndarray:
@@ -91,8 +101,11 @@ class SampleTransform:
         flag = cv2.IMREAD_COLOR
         sw, sh = source_size
         if data[:2] == b"\xff\xd8":
-            for f, reduced in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
-                               (2, cv2.IMREAD_REDUCED_COLOR_2)):
+            for f, reduced in (
+                (8, cv2.IMREAD_REDUCED_COLOR_8),
+                (4, cv2.IMREAD_REDUCED_COLOR_4),
+                (2, cv2.IMREAD_REDUCED_COLOR_2),
+            ):
                 if sw // f >= w and sh // f >= h:
                     flag = reduced
                     break
@@ -105,8 +118,10 @@ class SampleTransform:
         return np.ascontiguousarray(rgb), True
 
     def __call__(self, row: dict[str, Any]) -> dict[str, torch.Tensor]:
-        imgs, ok = zip(*(self.image(row["images"].get(c), self.source_sizes.get(c, (0, 0))) for c in self.cameras),
-                       strict=True)
+        imgs, ok = zip(
+            *(self.image(row["images"].get(c), self.source_sizes.get(c, (0, 0))) for c in self.cameras),
+            strict=True,
+        )
         types = [NODE_TYPES.get(t, 4) for t in row["node_types"]]
         prompt = self.tokenizer.prompt(row["task"], self.max_prompt_tokens)
         cot_in, cot_tgt = self.tokenizer.cot(row.get("cot_text", ""), self.max_cot_tokens)
@@ -159,7 +174,10 @@ def collate(samples: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         "images": torch.stack([s["images"] for s in samples]),
         "image_mask": torch.stack([s["image_mask"] for s in samples]),
         "state": torch.stack([s["state"] for s in samples]),
-        "node_pos": node_pos, "node_type": node_type, "node_mask": node_mask, "adj": adj,
+        "node_pos": node_pos,
+        "node_type": node_type,
+        "node_mask": node_mask,
+        "adj": adj,
         "prompt": _pad1([s["prompt"] for s in samples], PAD),
         "cot_in": _pad1([s["cot_in"] for s in samples], PAD),
         "cot_tgt": _pad1([s["cot_tgt"] for s in samples], IGNORE),
@@ -188,16 +206,22 @@ class ShardMeta:
         root = Path(root)
         info_p, stats_p = root / "meta" / "info.json", root / "meta" / "stats.json"
         if not info_p.is_file():
-            raise WorkdirError(f"{info_p}: missing; {root} is not a shard folder (make one with "
-                               f"'annotate shard --work W --out {root}')")
+            raise WorkdirError(
+                f"{info_p}: missing; {root} is not a shard folder (make one with "
+                f"'annotate shard --work W --out {root}')"
+            )
         if not stats_p.is_file():
-            raise WorkdirError(f"{stats_p}: missing, so state and action cannot be normalised; rerun "
-                               f"'annotate shard --work W --out {root}' to write it")
+            raise WorkdirError(
+                f"{stats_p}: missing, so state and action cannot be normalised; rerun "
+                f"'annotate shard --work W --out {root}' to write it"
+            )
         info = json.loads(info_p.read_text())
         stats = json.loads(stats_p.read_text())
         for key in ("observation.state", "action"):
             if key not in stats or "mean" not in stats[key] or "std" not in stats[key]:
-                raise WorkdirError(f"{stats_p}: '{key}' mean/std missing; rerun 'annotate shard --work W --out {root}'")
+                raise WorkdirError(
+                    f"{stats_p}: '{key}' mean/std missing; rerun 'annotate shard --work W --out {root}'"
+                )
         split_p = root / "meta" / "split.json"
         split = json.loads(split_p.read_text()) if split_p.is_file() else {}
         eps_p = root / "meta" / "episodes.jsonl"
@@ -210,7 +234,10 @@ class ShardMeta:
 
     @property
     def source_sizes(self) -> dict[str, tuple[int, int]]:
-        return {c: (int(v.get("width", 0)), int(v.get("height", 0))) for c, v in self.info.get("cameras", {}).items()}
+        return {
+            c: (int(v.get("width", 0)), int(v.get("height", 0)))
+            for c, v in self.info.get("cameras", {}).items()
+        }
 
     @property
     def joints(self) -> int:
@@ -233,7 +260,9 @@ class ShardMeta:
 
 def _offsets(col: pa.ChunkedArray) -> tuple[np.ndarray, pa.Array]:
     arr = col.combine_chunks()
-    return np.asarray(arr.offsets.to_numpy(), dtype=np.int64) - int(arr.offsets[0].as_py()), pc.list_flatten(arr)
+    return np.asarray(arr.offsets.to_numpy(), dtype=np.int64) - int(arr.offsets[0].as_py()), pc.list_flatten(
+        arr
+    )
 
 
 def rows_from_table(t: pa.Table, cameras: tuple[str, ...], joints: int, horizon: int) -> list[dict[str, Any]]:
@@ -248,8 +277,9 @@ def rows_from_table(t: pa.Table, cameras: tuple[str, ...], joints: int, horizon:
     if "action" in t.schema.names:
         a = pc.list_flatten(pc.list_flatten(t.column("action").combine_chunks()))
         action = np.asarray(a.to_numpy(), np.float32).reshape(n, horizon, joints)
-        pad = np.asarray(pc.list_flatten(t.column("action_is_pad").combine_chunks()).to_numpy(zero_copy_only=False),
-                         bool).reshape(n, horizon)
+        pad = np.asarray(
+            pc.list_flatten(t.column("action_is_pad").combine_chunks()).to_numpy(zero_copy_only=False), bool
+        ).reshape(n, horizon)
     pos_off, pos_flat = _offsets(t.column("graph.node_positions"))
     pos = np.asarray(pc.list_flatten(pos_flat).to_numpy(), np.float32).reshape(-1, 3)
     typ_off, typ_flat = _offsets(t.column("graph.node_types"))
@@ -265,10 +295,16 @@ def rows_from_table(t: pa.Table, cameras: tuple[str, ...], joints: int, horizon:
     fr = t.column("frame_index").to_numpy()
     for i in range(n):
         row: dict[str, Any] = {
-            "episode_index": int(ep[i]), "frame_index": int(fr[i]), "state": state[i],
-            "node_pos": pos[pos_off[i]:pos_off[i + 1]], "node_types": types[typ_off[i]:typ_off[i + 1]],
-            "node_valid": valid[val_off[i]:val_off[i + 1]], "edges": edges[e_off[i]:e_off[i + 1]],
-            "task": task[i], "cot_text": cot[i], "images": {c: imgs[c][i] for c in cameras},
+            "episode_index": int(ep[i]),
+            "frame_index": int(fr[i]),
+            "state": state[i],
+            "node_pos": pos[pos_off[i] : pos_off[i + 1]],
+            "node_types": types[typ_off[i] : typ_off[i + 1]],
+            "node_valid": valid[val_off[i] : val_off[i + 1]],
+            "edges": edges[e_off[i] : e_off[i + 1]],
+            "task": task[i],
+            "cot_text": cot[i],
+            "images": {c: imgs[c][i] for c in cameras},
         }
         if action is not None and pad is not None:
             row["action"], row["action_is_pad"] = action[i], pad[i]
@@ -302,17 +338,38 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         self.cameras = options.cameras or self.meta.cameras
         unknown = [c for c in self.cameras if c not in self.meta.cameras]
         if unknown:
-            raise SchemaError(f"{root}/meta/info.json: camera '{unknown[0]}' is not in the shards "
-                              f"({', '.join(self.meta.cameras)})")
-        self.transform = SampleTransform(self.cameras, Normalizer.from_stats(self.meta.stats), options.image_size,
-                                         options.max_prompt_tokens, options.max_cot_tokens, self.meta.source_sizes)
+            raise SchemaError(
+                f"{root}/meta/info.json: camera '{unknown[0]}' is not in the shards "
+                f"({', '.join(self.meta.cameras)})"
+            )
+        self.transform = SampleTransform(
+            self.cameras,
+            Normalizer.from_stats(self.meta.stats),
+            options.image_size,
+            options.max_prompt_tokens,
+            options.max_cot_tokens,
+            self.meta.source_sizes,
+        )
         self.episodes = self.meta.episode_set(options.split)
         self.units = self._units()
         if not self.units:
-            raise WorkdirError(f"{root}: no rows in the '{options.split}' split; use another split or more episodes")
-        self.columns = ["episode_index", "frame_index", "task", "cot.text", "observation.state", "action",
-                        "action_is_pad", "graph.node_positions", "graph.node_types", "graph.node_valid",
-                        "graph.edge_index", *(f"observation.images.{c}" for c in self.cameras)]
+            raise WorkdirError(
+                f"{root}: no rows in the '{options.split}' split; use another split or more episodes"
+            )
+        self.columns = [
+            "episode_index",
+            "frame_index",
+            "task",
+            "cot.text",
+            "observation.state",
+            "action",
+            "action_is_pad",
+            "graph.node_positions",
+            "graph.node_types",
+            "graph.node_valid",
+            "graph.edge_index",
+            *(f"observation.images.{c}" for c in self.cameras),
+        ]
 
     def _units(self) -> list[tuple[str, int]]:
         """(file, row group) pairs holding rows of the chosen episodes (from the row-group statistics)."""

@@ -74,8 +74,10 @@ class TrainResult:
         def fmt(d: dict[str, float | None]) -> str:
             return " ".join(f"{k}={'-' if v is None else f'{v:.4f}'}" for k, v in d.items())
 
-        return (f"train: {self.steps} steps; first {fmt(self.first)}; last(mean of 10) {fmt(self.last)}\n"
-                f"  checkpoint {self.checkpoint}\n  log {self.log}")
+        return (
+            f"train: {self.steps} steps; first {fmt(self.first)}; last(mean of 10) {fmt(self.last)}\n"
+            f"  checkpoint {self.checkpoint}\n  log {self.log}"
+        )
 
 
 def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
@@ -106,14 +108,30 @@ def _train(opts: TrainOptions) -> TrainResult:
     from annotator.workdir import atomic_write_bytes, atomic_write_json
 
     torch.manual_seed(opts.seed)
-    ds_opts = DatasetOptions(split=opts.split, image_size=opts.image_size, shuffle_buffer=opts.shuffle_buffer,
-                             seed=opts.seed, max_cot_tokens=opts.max_cot_tokens)
+    ds_opts = DatasetOptions(
+        split=opts.split,
+        image_size=opts.image_size,
+        shuffle_buffer=opts.shuffle_buffer,
+        seed=opts.seed,
+        max_cot_tokens=opts.max_cot_tokens,
+    )
     ds = ShardDataset(opts.shards, ds_opts)
-    loader = DataLoader(ds, batch_size=opts.batch_size, collate_fn=collate, num_workers=opts.workers,
-                        persistent_workers=opts.workers > 0)
-    mcfg = ModelConfig(joints=ds.meta.joints, horizon=ds.meta.horizon, cameras=len(ds.cameras),
-                       image_size=opts.image_size, d_model=opts.d_model, patch=opts.patch,
-                       max_text_tokens=ds_opts.max_prompt_tokens + opts.max_cot_tokens)
+    loader = DataLoader(
+        ds,
+        batch_size=opts.batch_size,
+        collate_fn=collate,
+        num_workers=opts.workers,
+        persistent_workers=opts.workers > 0,
+    )
+    mcfg = ModelConfig(
+        joints=ds.meta.joints,
+        horizon=ds.meta.horizon,
+        cameras=len(ds.cameras),
+        image_size=opts.image_size,
+        d_model=opts.d_model,
+        patch=opts.patch,
+        max_text_tokens=ds_opts.max_prompt_tokens + opts.max_cot_tokens,
+    )
     model = GraphCoTModel(mcfg)
     optim = torch.optim.AdamW(model.parameters(), lr=opts.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: min(1.0, (s + 1) / 20))
@@ -122,8 +140,14 @@ def _train(opts: TrainOptions) -> TrainResult:
 
     log: list[dict[str, Any]] = []
     it = iter(loader)
-    bar = tqdm(range(opts.steps), desc="train", unit="step", file=sys.stderr, disable=not sys.stderr.isatty(),
-               dynamic_ncols=True)
+    bar = tqdm(
+        range(opts.steps),
+        desc="train",
+        unit="step",
+        file=sys.stderr,
+        disable=not sys.stderr.isatty(),
+        dynamic_ncols=True,
+    )
     model.train()
     for step in bar:
         batch = next(it)
@@ -138,26 +162,40 @@ def _train(opts: TrainOptions) -> TrainResult:
         optim.step()
         sched.step()
         applied = float(out["cot_applied"])
-        rec = {"step": step, "loss": float(out["loss"].detach()), "action_loss": float(out["action"].detach()),
-               "cot_loss": float(out["cot"].detach()) if applied > 0 else None, "cot_applied": applied}
+        rec = {
+            "step": step,
+            "loss": float(out["loss"].detach()),
+            "action_loss": float(out["action"].detach()),
+            "cot_loss": float(out["cot"].detach()) if applied > 0 else None,
+            "cot_applied": applied,
+        }
         log.append(rec)
-        bar.set_postfix(loss=f"{rec['loss']:.3f}", action=f"{rec['action_loss']:.3f}",
-                        cot="-" if rec["cot_loss"] is None else f"{rec['cot_loss']:.3f}")
+        bar.set_postfix(
+            loss=f"{rec['loss']:.3f}",
+            action=f"{rec['action_loss']:.3f}",
+            cot="-" if rec["cot_loss"] is None else f"{rec['cot_loss']:.3f}",
+        )
 
     opts.out.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
-    torch.save({
-        "format": CHECKPOINT_FORMAT,
-        "model_config": mcfg.to_dict(),
-        "state_dict": model.state_dict(),
-        "normalizer": ds.transform.normalizer.to_dict(),
-        "cameras": list(ds.cameras),
-        "source_sizes": {c: list(v) for c, v in ds.meta.source_sizes.items()},
-        "dataset": {"image_size": list(opts.image_size), "max_prompt_tokens": ds_opts.max_prompt_tokens,
-                    "max_cot_tokens": opts.max_cot_tokens},
-        "joints": ds.meta.info["features"]["observation.state"]["names"],
-        "steps": opts.steps,
-    }, buf)
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model_config": mcfg.to_dict(),
+            "state_dict": model.state_dict(),
+            "normalizer": ds.transform.normalizer.to_dict(),
+            "cameras": list(ds.cameras),
+            "source_sizes": {c: list(v) for c, v in ds.meta.source_sizes.items()},
+            "dataset": {
+                "image_size": list(opts.image_size),
+                "max_prompt_tokens": ds_opts.max_prompt_tokens,
+                "max_cot_tokens": opts.max_cot_tokens,
+            },
+            "joints": ds.meta.info["features"]["observation.state"]["names"],
+            "steps": opts.steps,
+        },
+        buf,
+    )
     ckpt = opts.out / CHECKPOINT
     atomic_write_bytes(ckpt, buf.getvalue())
     options = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(opts).items()}

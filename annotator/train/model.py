@@ -119,13 +119,17 @@ class ActionExpert(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.pos = nn.Parameter(torch.zeros(1, cfg.horizon + 1, d))
         nn.init.normal_(self.pos, std=0.02)
-        layer = nn.TransformerDecoderLayer(d, cfg.heads, 4 * d, dropout=0.0, batch_first=True, norm_first=True)
+        layer = nn.TransformerDecoderLayer(
+            d, cfg.heads, 4 * d, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.layers = nn.TransformerDecoder(layer, cfg.expert_layers)
         self.norm = nn.LayerNorm(d)
         self.out = nn.Linear(d, cfg.joints)
         self.d = d
 
-    def forward(self, noisy: Tensor, tau: Tensor, state: Tensor, memory: Tensor, memory_pad: Tensor) -> Tensor:
+    def forward(
+        self, noisy: Tensor, tau: Tensor, state: Tensor, memory: Tensor, memory_pad: Tensor
+    ) -> Tensor:
         """The vector field v(A^tau, tau | obs): [B, H, J]."""
         t = self.time_mlp(sinusoidal(tau, self.d))[:, None, :]
         x = torch.cat([self.state_in(state)[:, None, :], self.action_in(noisy) + t], dim=1) + self.pos
@@ -153,7 +157,9 @@ class GraphCoTModel(nn.Module):
         self.text_pos = nn.Parameter(torch.zeros(1, cfg.max_text_tokens, d))
         self.segment = nn.Embedding(3, d)  # image, graph, text
         nn.init.normal_(self.text_pos, std=0.02)
-        layer = nn.TransformerEncoderLayer(d, cfg.heads, 4 * d, dropout=0.0, batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            d, cfg.heads, 4 * d, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.backbone = nn.TransformerEncoder(layer, cfg.backbone_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
         self.cot_head = nn.Linear(d, cfg.vocab_size)
@@ -181,7 +187,9 @@ class GraphCoTModel(nn.Module):
         allowed = torch.ones(L, L, dtype=torch.bool, device=x.device)
         if L > n_prefix:
             allowed[:n_prefix, n_prefix:] = False
-            allowed[n_prefix:, n_prefix:] = torch.tril(torch.ones(L - n_prefix, L - n_prefix, dtype=torch.bool))
+            allowed[n_prefix:, n_prefix:] = torch.tril(
+                torch.ones(L - n_prefix, L - n_prefix, dtype=torch.bool)
+            )
         attn = torch.zeros(L, L, device=x.device).masked_fill(~allowed, float("-inf"))
         h = self.backbone(x, mask=attn, src_key_padding_mask=pad.float().masked_fill(pad, float("-inf")))
         return Prefix(self.norm(h), pad, n_prefix)
@@ -196,8 +204,15 @@ class GraphCoTModel(nn.Module):
         return self.expert(noisy, tau, state, prefix.hidden, pad)
 
     # -------------------------------------------------------------------------------- training
-    def losses(self, batch: dict[str, Tensor], drop: Tensor, tau: Tensor, noise: Tensor, lambda_cot: float = 1.0,
-               lambda_action: float = 1.0) -> dict[str, Tensor]:
+    def losses(
+        self,
+        batch: dict[str, Tensor],
+        drop: Tensor,
+        tau: Tensor,
+        noise: Tensor,
+        lambda_cot: float = 1.0,
+        lambda_action: float = 1.0,
+    ) -> dict[str, Tensor]:
         """L = mean_b[(1 - d)(lambda_CoT L_CoT + lambda_action L_action) + d L_action].
 
         ``drop`` [B] is d ~ Bernoulli(p); the CoT head is evaluated only on the samples with d = 0, so
@@ -224,8 +239,12 @@ class GraphCoTModel(nn.Module):
             l_cot = l_cot.index_put((idx,), ce.sum(1) / n)
         d = drop.to(l_action.dtype)
         total = ((1 - d) * (lambda_cot * l_cot + lambda_action * l_action) + d * l_action).mean()
-        return {"loss": total, "action": l_action.mean(), "cot": (l_cot * (1 - d)).sum() / (1 - d).sum().clamp(min=1),
-                "cot_applied": (1 - d).mean()}
+        return {
+            "loss": total,
+            "action": l_action.mean(),
+            "cot": (l_cot * (1 - d)).sum() / (1 - d).sum().clamp(min=1),
+            "cot_applied": (1 - d).mean(),
+        }
 
 
 def integrate_flow(velocity: Callable[[Tensor, Tensor], Tensor], noise: Tensor, steps: int) -> Tensor:

@@ -26,7 +26,9 @@ class PolicyStep:
     cot: str | None  # the generated CoT (first frame only)
 
 
-def observation_from_shard_row(row: dict[str, Any], cameras: tuple[str, ...], joints: int, horizon: int) -> dict[str, Any]:
+def observation_from_shard_row(
+    row: dict[str, Any], cameras: tuple[str, ...], joints: int, horizon: int
+) -> dict[str, Any]:
     """A shard row as returned by pyarrow's ``to_pylist`` -> the observation dict the policy takes."""
     import pyarrow as pa
 
@@ -34,8 +36,14 @@ def observation_from_shard_row(row: dict[str, Any], cameras: tuple[str, ...], jo
 
 
 class GraphCoTPolicy:
-    def __init__(self, model: GraphCoTModel, transform: SampleTransform, flow_steps: int = 10,
-                 max_cot_tokens: int = 160, seed: int = 0) -> None:
+    def __init__(
+        self,
+        model: GraphCoTModel,
+        transform: SampleTransform,
+        flow_steps: int = 10,
+        max_cot_tokens: int = 160,
+        seed: int = 0,
+    ) -> None:
         self.model = model.eval()
         self.transform = transform
         self.flow_steps = flow_steps
@@ -49,16 +57,23 @@ class GraphCoTPolicy:
     def load(cls, checkpoint: Path, flow_steps: int = 10, seed: int = 0) -> GraphCoTPolicy:
         checkpoint = Path(checkpoint)
         if not checkpoint.is_file():
-            raise WorkdirError(f"{checkpoint}: no checkpoint; run 'annotate train --shards S --out DIR' first")
+            raise WorkdirError(
+                f"{checkpoint}: no checkpoint; run 'annotate train --shards S --out DIR' first"
+            )
         ck = torch.load(io.BytesIO(checkpoint.read_bytes()), map_location="cpu", weights_only=True)
         mc = dict(ck["model_config"])
         mc["image_size"] = tuple(mc["image_size"])
         model = GraphCoTModel(ModelConfig(**mc))
         model.load_state_dict(ck["state_dict"])
         ds = ck["dataset"]
-        transform = SampleTransform(tuple(ck["cameras"]), Normalizer.from_dict(ck["normalizer"]),
-                                    tuple(ds["image_size"]), ds["max_prompt_tokens"], ds["max_cot_tokens"],
-                                    {c: (int(v[0]), int(v[1])) for c, v in ck.get("source_sizes", {}).items()})
+        transform = SampleTransform(
+            tuple(ck["cameras"]),
+            Normalizer.from_dict(ck["normalizer"]),
+            tuple(ds["image_size"]),
+            ds["max_prompt_tokens"],
+            ds["max_cot_tokens"],
+            {c: (int(v[0]), int(v[1])) for c, v in ck.get("source_sizes", {}).items()},
+        )
         return cls(model, transform, flow_steps, ds["max_cot_tokens"], seed)
 
     def reset(self) -> None:

@@ -93,6 +93,8 @@ def load_episode(opts: ViewOptions) -> EpisodeView:
 
 
 VIEWER_PORT = 9876
+# Seconds to wait for a viewer to take the whole episode before giving up.
+FLUSH_TIMEOUT_S = 120.0
 
 
 def _listening(port: int) -> bool:
@@ -139,6 +141,27 @@ def spawn_viewer(memory_limit: str, port: int = VIEWER_PORT, wait_s: float = 10.
     )
 
 
+def check_reachable(url: str, timeout_s: float = 3.0) -> None:
+    """Refuse a --connect URL nothing listens at (the SDK would otherwise wait for it forever)."""
+    import socket
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    if not parsed.scheme.startswith("rerun") or not parsed.hostname:
+        raise ViewError(
+            f"annotate view: --connect '{url}' is not a Rerun URL like rerun+http://127.0.0.1:9876/proxy"
+        )
+    port = parsed.port or (443 if parsed.scheme.endswith("https") else 9876)
+    try:
+        with socket.create_connection((parsed.hostname, port), timeout=timeout_s):
+            pass
+    except OSError as err:
+        raise ViewError(
+            f"annotate view: --connect '{url}': nothing listens at {parsed.hostname}:{port} ({err.strerror or err}); "
+            "start a viewer with 'rerun' or use --save FILE.rrd"
+        ) from err
+
+
 def open_recording(ep: EpisodeView, opts: ViewOptions, save_to: Path | None = None) -> rr.RecordingStream:
     """A recording stream (recording id = the episode) connected to the chosen destination."""
     import rerun as rr
@@ -151,6 +174,7 @@ def open_recording(ep: EpisodeView, opts: ViewOptions, save_to: Path | None = No
     if save_to is not None:
         rec.save(save_to, default_blueprint=bp)
     elif opts.connect is not None:
+        check_reachable(opts.connect)
         try:
             rec.connect_grpc(opts.connect, default_blueprint=bp)
         except Exception as err:  # rerun raises plain exceptions for a malformed URL
@@ -174,11 +198,13 @@ def view_episode(opts: ViewOptions) -> Path | None:
     """Log the episode to the destination the options name; returns the .rrd path when saving."""
     from annotator.view.record import record_episode
 
+    if opts.connect is not None:
+        check_reachable(opts.connect)  # before the (slow) loading
     ep = load_episode(opts)
     if opts.save is None:
         rec = open_recording(ep, opts)
         record_episode(rec, ep)
-        rec.flush()
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)  # a viewer that went away must not hang the command
         return None
     final = opts.save
     final.parent.mkdir(parents=True, exist_ok=True)
