@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import os
 import shutil
 import subprocess
@@ -196,9 +197,7 @@ def test_missing_camera_info_without_intrinsics(short_log: Path, tmp_path: Path)
     episode = ingest(bad, tmp_path / "W", cfg)
     info = Workdir(tmp_path / "W").done_record(episode, "ingest")
     assert info is not None
-    cam = __import__("json").loads((tmp_path / "W/episodes/noinfo/ingest/camera_info.json").read_text())[
-        "head"
-    ]
+    cam = json.loads((tmp_path / "W/episodes/noinfo/ingest/camera_info.json").read_text())["head"]
     assert (
         cam["source"] == "config"
         and cam["K"][0] == pytest.approx(fx)
@@ -292,7 +291,7 @@ def test_reference_camera_gap_is_reported(short_log: Path, tmp_path: Path) -> No
     work = tmp_path / "W"
     episode = ingest(bad, work)
     stats = stage("align", episode, work)
-    report = __import__("json").loads((work / "episodes" / episode / "align" / "report.json").read_text())
+    report = json.loads((work / "episodes" / episode / "align" / "report.json").read_text())
     removed = int(((t >= lo) & (t <= hi)).sum())
     assert report["frames"] == len(t) - removed
     gap = int(t[t > hi][0] - t[8])

@@ -105,6 +105,32 @@ def test_config_change_redoes_that_stage_and_later_ones(
     assert info["pipeline"]["config"]["shard"]["zstd_level"] == 9
 
 
+def test_upstream_config_change_redoes_from_that_stage_on(
+    sim_log: Callable[..., Path], tmp_path: Path
+) -> None:
+    """[graph] redoes graph and cot; [align] redoes align, graph and cot; ingest is kept (a short log)."""
+    log = sim_log(seconds=1.0)
+    work, out = tmp_path / "W", tmp_path / "S"
+    first = run((log,), work, out, workers=1)
+    assert all(counts(first, s) == (1, 0, 0) for s in ("ingest", "align", "graph", "cot")), first.render()
+    text = PIPELINE.read_text().replace('urdf = "../', f'urdf = "{ROOT}/')
+    toml = tmp_path / "p.toml"
+    edits: list[tuple[Callable[[str], str], tuple[str, ...]]] = [
+        (lambda t: t.replace("[graph]\n", "[graph]\nmin_score = 0.5\n"), ("graph", "cot")),
+        (
+            lambda t: t.replace("state_max_gap_ms = 20.0", "state_max_gap_ms = 15.0"),
+            ("align", "graph", "cot"),
+        ),
+    ]
+    for edit, redone in edits:
+        assert edit(text) != text
+        toml.write_text(edit(text))
+        res = run((log,), work, out, pipeline=toml, workers=1)
+        assert res.ok, res.render()
+        for s in ("ingest", "align", "graph", "cot"):
+            assert counts(res, s) == ((1, 0, 0) if s in redone else (0, 1, 0)), (s, res.counts())
+
+
 def test_failed_episode_does_not_stop_the_others(
     template: tuple[Path, tuple[Path, Path]], tmp_path: Path, sim_log: Callable[..., Path]
 ) -> None:
@@ -292,6 +318,7 @@ def test_ray_matches_local_and_retries_only_infrastructure_failures(
         assert counts(res, "cot") == (1, 1, 0) and counts(res, "graph") == (0, 2, 0)
         assert tree_bytes(tmp_path / "SR") == tree_bytes(tmp_path / "SL")
         assert ray.is_initialized()  # a cluster the caller started is left running
+        assert [n["NodeManagerAddress"] for n in ray.nodes()] == ["127.0.0.1"]  # loopback only
 
         empty = tmp_path / "empty.mcap"
         empty.write_bytes(b"")
