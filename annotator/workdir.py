@@ -69,6 +69,27 @@ def file_hash(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
+@contextlib.contextmanager
+def atomic_dir(final: Path) -> Iterator[Path]:
+    """Yield an empty temporary sibling of ``final``; when the block succeeds it replaces ``final``
+    with two renames, and when it fails it is removed. A crash leaves the old folder or nothing."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = final.with_name(f".{final.name}.old-{os.getpid()}")
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
 @dataclass(frozen=True)
 class Workdir:
     root: Path
@@ -135,22 +156,8 @@ class Workdir:
     @contextlib.contextmanager
     def stage_output(self, episode: str, stage: str) -> Iterator[Path]:
         """Yield a temporary folder; on success it replaces the stage's folder atomically."""
-        final = self.stage_dir(episode, stage)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.with_name(f".{stage}.tmp-{os.getpid()}")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-        try:
+        with atomic_dir(self.stage_dir(episode, stage)) as tmp:
             yield tmp
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        old = final.with_name(f".{stage}.old-{os.getpid()}")
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
 
     def mark_done(self, episode: str, stage: str, config_hash: str, input_hash: str, stats: dict[str, Any]) -> None:
         atomic_write_json(

@@ -18,8 +18,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +32,7 @@ import annotator
 from annotator import schemas
 from annotator.config import PipelineConfig
 from annotator.errors import SchemaError, WorkdirError
-from annotator.workdir import Workdir, dumps_json, file_hash, read_json
+from annotator.workdir import Workdir, atomic_dir, dumps_json, file_hash, read_json
 
 SCHEMA_NAME = "shard"
 ANNOTATOR_VERSION_KEY = b"graphcot.annotator_version"
@@ -848,13 +846,10 @@ def build_shards(work: Workdir, cfg: PipelineConfig, episodes: list[str], out: P
         )
     tasks = sorted({r.task for r in records})
 
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    (tmp / "data").mkdir(parents=True)
     target = cfg.shard.target_shard_mb * 1024 * 1024
     shard_files: list[str] = []
-    try:
+    with atomic_dir(out) as tmp:
+        (tmp / "data").mkdir()
         writer: pq.ParquetWriter | None = None
         current = ""
         row = 0
@@ -873,14 +868,6 @@ def build_shards(work: Workdir, cfg: PipelineConfig, episodes: list[str], out: P
         if writer is not None:
             writer.close()
         _write_meta(tmp, work, cfg, cameras, records, tasks, shard_files, pipeline_hash)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = out.with_name(f".{out.name}.old-{os.getpid()}")
-    if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
     size = sum((out / f).stat().st_size for f in shard_files)
     return {
         "episodes": len(records),
