@@ -115,8 +115,15 @@ def main() -> None:
         sim_seconds = args.episodes * args.seconds
         base = least_work(logs, tmp, load_pipeline(PIPELINE).shard.zstd_level)
         rows, stage_secs = [], {}
-        for spec in args.executors.split(","):
-            ex, w = spec.split(":")
+        specs = [spec.split(":") for spec in args.executors.split(",")]
+        ray_start = None
+        if any(ex == "ray" for ex, _ in specs):  # one warm local cluster for every Ray row, timed apart
+            from annotator.executors import ray_init
+
+            t0 = time.perf_counter()
+            ray = ray_init(None, num_cpus=max(int(w) for ex, w in specs if ex == "ray"))
+            ray_start = time.perf_counter() - t0
+        for ex, w in specs:
             dt, res = timed_run(logs, tmp, ex, int(w))
             rows.append((ex, int(w), dt, args.episodes / dt * 60.0, dt / base, sim_seconds / dt))
             if not stage_secs:
@@ -144,6 +151,12 @@ def main() -> None:
                 f"where the time goes ({rows[0][0]}:{rows[0][1]}, summed over episodes): "
                 + ", ".join(f"{s} {v:.1f} s ({100 * v / total:.0f}%)" for s, v in stage_secs.items())
             )
+        if ray_start is not None:
+            print(
+                f"ray rows: on one local cluster started beforehand ({ray_start:.1f} s to start, not in the rows; "
+                "`annotate run --executor ray` without --address pays it, plus ~1.5 s to stop)"
+            )
+            ray.shutdown()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
