@@ -97,13 +97,18 @@ def bench_accuracy(resolutions: list[str], seconds: float, keep: Path | None) ->
             print(f"[{res}] simulated + ingested + aligned in {time.perf_counter() - t0:.0f} s", flush=True)
             for noise_name, noise in (("none", DetectorNoiseConfig()),
                                       ("jitter2px+miss5%+fp0.2", DetectorNoiseConfig(**NOISE))):  # type: ignore[arg-type]
-                for mode in ("center", "median", "centroid"):
+                # "centroid-cam": the default mode with the held-object rule off (grasp_radius_m = 0), so
+                # a carried object's node comes from the depth image alone, not from the gripper's FK.
+                for mode in ("center", "median", "centroid", "centroid-cam"):
                     dst = tmp / res / f"g_{mode}_{noise_name[:4]}"
                     shutil.rmtree(dst, ignore_errors=True)
                     shutil.copytree(src, dst)
                     work = Workdir(dst)
                     (episode,) = work.episodes()
-                    cfg = dataclasses.replace(base, graph=dataclasses.replace(base.graph, depth=mode, noise=noise))
+                    graph_cfg = dataclasses.replace(base.graph, depth=mode.split("-")[0], noise=noise)  # type: ignore[arg-type]
+                    if mode == "centroid-cam":
+                        graph_cfg = dataclasses.replace(graph_cfg, grasp_radius_m=0.0)
+                    cfg = dataclasses.replace(base, graph=graph_cfg)
                     t0 = time.perf_counter()
                     res_stats = run_stage("graph", episode, cfg, work, force=True)
                     dt = time.perf_counter() - t0
@@ -117,10 +122,10 @@ def bench_accuracy(resolutions: list[str], seconds: float, keep: Path | None) ->
     print()
     print("Object-node error vs the true object centre (mm), food_preparation v1, seed 0, "
           f"{seconds:g} s episodes; resting / moving (carried) objects")
-    print(f"{'resolution':10s} {'detector noise':24s} {'mode':9s} {'rest med':>8s} {'rest p95':>8s} "
+    print(f"{'resolution':10s} {'detector noise':24s} {'mode':12s} {'rest med':>8s} {'rest p95':>8s} "
           f"{'move med':>8s} {'move p95':>8s} {'n rest':>6s} {'n move':>6s} {'missed':>6s} {'graph s':>7s}")
     for res, noise_name, mode, r, m, dt, _frames, missed in rows:
-        print(f"{res:10s} {noise_name:24s} {mode:9s} {r['median_mm']:8.1f} {r['p95_mm']:8.1f} {m['median_mm']:8.1f} "
+        print(f"{res:10s} {noise_name:24s} {mode:12s} {r['median_mm']:8.1f} {r['p95_mm']:8.1f} {m['median_mm']:8.1f} "
               f"{m['p95_mm']:8.1f} {r['n']:6d} {m['n']:6d} {missed:6d} {dt:7.1f}")
     print("(graph s: wall time of the graph stage for the whole episode, "
           f"{rows[0][6] if rows else 0} frames at 30 Hz)")

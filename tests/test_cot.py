@@ -237,7 +237,7 @@ def read_cot(work: Workdir, episode: str) -> tuple[pa.Table, list[dict[str, Any]
 
 
 def validator() -> Any:
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema
     spec = json.loads((SCHEMA_DIR / "cot_record.json").read_text())
     jsonschema.Draft202012Validator.check_schema(spec)
     return jsonschema.Draft202012Validator(spec)
@@ -496,17 +496,6 @@ def test_gripper_intervals_hysteresis(values: list[float]) -> None:
 VARIANTS = [(task, v) for task in ("food_preparation", "outfit_selection") for v in (1, 2, 3)]
 
 
-def _sim_ready() -> bool:
-    try:
-        import annotator.sim.generate  # noqa: F401
-        import annotator.stages.graph  # noqa: F401
-        import annotator.stages.ingest  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _sim_ready(), reason="the simulator, ingest or graph stage is not in the tree yet")
 @pytest.mark.parametrize(("task", "variant"), VARIANTS)
 def test_simulated_feasibility_feedback_and_arms(staged_work: Any, task: str, variant: int) -> None:
     work_path = staged_work("graph", task=task, variant=variant)
@@ -549,7 +538,6 @@ def test_simulated_feasibility_feedback_and_arms(staged_work: Any, task: str, va
     assert stats["assignments"] == {k: meta["assignments"][k] for k in truth_present}
 
 
-@pytest.mark.skipif(not _sim_ready(), reason="the simulator, ingest or graph stage is not in the tree yet")
 @pytest.mark.parametrize(("task", "variant"), [("food_preparation", 2), ("outfit_selection", 1)])
 def test_simulated_with_a_noisy_detector(staged_work: Any, tmp_path: Path, task: str, variant: int) -> None:
     """The same episodes with 20 % of the detections dropped, jittered boxes and a false box of a missing

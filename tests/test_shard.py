@@ -201,8 +201,6 @@ def test_action_chunks_and_depth_units() -> None:
 
 
 def test_shard_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("annotator.sim.generate")
-    pytest.importorskip("annotator.stages.cot")
     from annotator.validate import validate_shards
     from annotator.workdir import Workdir
 
@@ -226,7 +224,6 @@ def test_shard_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: 
 
 
 def test_simulated_images_null_exactly_where_align_paired_nothing(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("annotator.stages.cot")
     from annotator.workdir import Workdir
 
     work = Workdir(staged_work("cot"))

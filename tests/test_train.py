@@ -194,8 +194,6 @@ def test_p1_never_applies_the_cot_loss(shards: Path, tmp_path: Path) -> None:
 
 
 def test_train_on_a_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("annotator.sim.generate")
-    pytest.importorskip("annotator.stages.cot")
     from annotator.workdir import Workdir
 
     work = Workdir(staged_work("cot"))
