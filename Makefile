@@ -34,7 +34,8 @@ demo: $(STAMP)
 	$(BIN)/annotate run $(SAMPLE_LOG) --pipeline pipelines/sim_food_preparation.toml --work $(DEMO_WORK) --out $(DEMO_SHARDS)
 	$(BIN)/annotate validate $(DEMO_SHARDS)
 	$(BIN)/annotate view --work $(DEMO_WORK) --episode $$(ls $(DEMO_WORK)/episodes | head -n1) --save demo_out/episode.rrd
-	@echo "demo: shards in $(DEMO_SHARDS), recording in demo_out/episode.rrd (open with: $(BIN)/rerun demo_out/episode.rrd)"
+	$(BIN)/annotate train --shards $(DEMO_SHARDS) --steps 30 --out demo_out/train
+	@echo "demo: shards in $(DEMO_SHARDS), recording in demo_out/episode.rrd (open with: $(BIN)/rerun demo_out/episode.rrd), model in demo_out/train"
 
 lint: $(DEV_STAMP)
 	$(BIN)/ruff check annotator tests benchmarks

@@ -1,14 +1,16 @@
 """`annotate run` throughput: episodes per minute (local and Ray, 1 and 2 workers), the end-to-end time
 against the least work any converter must do, and the real-time factor.
 
-The least work: one bare read of every log with mcap's reader plus one write of the same payload bytes
-to Parquet with the shards' codec (zstd, level [shard] zstd_level). Everything is measured side by side
+The least work: one bare read of every log with mcap's reader plus one write of the payload bytes to
+Parquet with the shards' codec (zstd, level [shard] zstd_level), in two variants: every topic of the log,
+and only what the shards carry (the configured cameras' colour and depth topics and the joint state and
+command streams; not the simulator-only segmentation and truth topics); the ratios are against the latter. Everything is measured side by side
 in one run, on the same simulated episodes; each executor row starts from an empty work folder (a Ray
 row includes starting and stopping its local cluster). Where the time goes: the per-stage wall seconds
 of the 1-worker local run, summed over the episodes.
 
     .venv/bin/python benchmarks/bench_run.py [--episodes 3] [--seconds 6] [--resolution 640x480]
-        [--executors local:1,local:2,ray:1,ray:2] [--logs DIR (reuse simulated logs)]
+        [--executors local:1,local:2,ray:1,ray:2 | --no-ray] [--logs DIR (reuse simulated logs)]
 """
 
 from __future__ import annotations
@@ -30,8 +32,17 @@ ROOT = Path(__file__).resolve().parent.parent
 PIPELINE = ROOT / "pipelines" / "sim_food_preparation.toml"
 
 
-def least_work(logs: list[Path], out: Path, zstd_level: int) -> float:
-    """Seconds for one bare read of the logs plus one zstd Parquet write of their payload bytes."""
+def shard_topics(cfg) -> set[str]:  # type: ignore[no-untyped-def]
+    """The log topics whose payload ends up in the shards: the cameras' colour and depth, the joint streams."""
+    topics = {cfg.streams.joint_state, cfg.streams.joint_command}
+    for cam in cfg.cameras.values():
+        topics |= {cam.rgb, cam.depth}
+    return {t for t in topics if t}
+
+
+def least_work(logs: list[Path], out: Path, zstd_level: int, topics: set[str] | None = None) -> float:
+    """Seconds for one bare read of the logs plus one zstd Parquet write of their payload bytes (of the
+    messages on ``topics``; None: every message)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     from mcap.reader import make_reader
@@ -40,7 +51,9 @@ def least_work(logs: list[Path], out: Path, zstd_level: int) -> float:
     for i, log in enumerate(logs):
         topics, times, payloads = [], [], []
         with open(log, "rb") as fh:
-            for _schema, channel, message in make_reader(fh).iter_messages():
+            for _schema, channel, message in make_reader(fh).iter_messages(
+                topics=sorted(topics) if topics is not None else None
+            ):
                 topics.append(channel.topic)
                 times.append(message.log_time)
                 payloads.append(message.data)
@@ -86,6 +99,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--resolution", default="640x480")
     ap.add_argument("--executors", default="local:1,local:2,ray:1,ray:2")
+    ap.add_argument("--no-ray", action="store_true", help="drop the ray rows of --executors")
     ap.add_argument("--logs", type=Path, default=None, help="a folder for the simulated logs (kept, reused)")
     args = ap.parse_args()
 
@@ -113,9 +127,13 @@ def main() -> None:
             )
             print(f"simulated {args.episodes} episodes in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         sim_seconds = args.episodes * args.seconds
-        base = least_work(logs, tmp, load_pipeline(PIPELINE).shard.zstd_level)
+        cfg = load_pipeline(PIPELINE)
+        base_all = least_work(logs, tmp, cfg.shard.zstd_level)
+        base = least_work(logs, tmp, cfg.shard.zstd_level, shard_topics(cfg))
         rows, stage_secs = [], {}
         specs = [spec.split(":") for spec in args.executors.split(",")]
+        if args.no_ray:
+            specs = [s for s in specs if s[0] != "ray"]
         ray_start = None
         if any(ex == "ray" for ex, _ in specs):  # one warm local cluster for every Ray row, timed apart
             from annotator.executors import ray_init
@@ -138,7 +156,11 @@ def main() -> None:
             f"{args.episodes} episodes x {args.seconds:g} s ({mb:.0f} MB of MCAP), three {args.resolution} RGB-D "
             f"cameras at 30 Hz + 150 Hz streams; {os.cpu_count()} CPUs"
         )
-        print(f"least work (bare mcap read + zstd Parquet write of the payload): {base:.2f} s")
+        print(f"least work (bare mcap read + zstd Parquet write of the payload), every topic: {base_all:.2f} s")
+        print(
+            f"least work, only the topics the shards carry (rgb + depth of {len(cfg.cameras)} cameras, joint "
+            f"streams): {base:.2f} s  <- 'vs least work' below"
+        )
         print(
             f"{'executor':8s} {'workers':>7s} {'seconds':>8s} {'episodes/min':>13s} {'vs least work':>14s} "
             f"{'x real time':>12s}"

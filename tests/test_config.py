@@ -98,3 +98,22 @@ def test_cli_bad_config_exits_2_with_one_line(tmp_path: Path) -> None:
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "[cot] bogus: unknown key" in lines[0] and str(p) in lines[0]
     assert not (tmp_path / "w").exists()
+
+
+def test_every_key_is_documented_in_the_pipelines_readme() -> None:
+    """Each leaf key of every config section appears, as `key`, in pipelines/README.md."""
+    import dataclasses
+
+    from annotator import config as c
+
+    text = (ROOT / "pipelines" / "README.md").read_text()
+    sections = [c.RobotConfig, c.CameraConfig, c.StreamsConfig, c.AlignConfig, c.GraphConfig,
+                c.DetectorNoiseConfig, c.OpenAIConfig, c.CotConfig, c.ShardConfig]
+    missing = []
+    for cls in sections:
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(f.type) or f.name in ("noise", "openai"):
+                continue
+            if f"`{f.name}`" not in text:
+                missing.append(f"{cls.__name__}.{f.name}")
+    assert not missing, f"undocumented pipeline keys: {missing}"

@@ -76,6 +76,20 @@ def valid_depth(d: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray
         return np.isfinite(d) & (d >= min_depth) & (d <= max_depth)
 
 
+def mask_nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.nonzero`` of a 2-D mask (same arrays, same order), scanning only the mask's bounding box:
+    a detection's mask covers a small part of a full-image array."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return np.nonzero(mask)
+    r0, r1 = rows[0], rows[-1] + 1
+    band = mask[r0:r1]
+    cols = np.flatnonzero(band.any(axis=0))
+    c0 = cols[0]
+    rr, cc = np.nonzero(band[:, c0:cols[-1] + 1])
+    return rr + r0, cc + c0
+
+
 @dataclass(frozen=True)
 class DepthEstimate:
     """A detection's 3D point in the camera frame and how it was obtained."""
@@ -194,7 +208,7 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
         what = "in the box"
     else:
         what = "in the mask"
-    rows, cols = np.nonzero(mask)
+    rows, cols = mask_nonzero(mask)
     d = depth[rows, cols].astype(np.float64)
     ok = valid_depth(d, min_depth, max_depth)
     if not ok.any():
@@ -231,7 +245,7 @@ OCCLUSION_STEP_M = 0.01
 def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float) -> float:
     """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
     ``OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there."""
-    rows, cols = np.nonzero(mask)
+    rows, cols = mask_nonzero(mask)
     if rows.size == 0:
         return 0.0
     r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1

@@ -51,18 +51,23 @@ class RowReader:
         sizes = [self.file.metadata.row_group(g).num_rows for g in range(self.file.num_row_groups)]
         self.starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         self._group = -1
-        self._cols: dict[str, list[Any]] = {}
+        self._cols: dict[str, Any] = {}
 
-    def row(self, i: int) -> dict[str, Any]:
+    def row(self, i: int, columns: list[str] | None = None) -> dict[str, Any]:
+        """Row ``i`` (all of COLUMNS, or just ``columns``); a row group's column is read once, when first asked."""
         g = int(np.searchsorted(self.starts, i, side="right") - 1)
         if not (0 <= i < self.starts[-1]):
             raise WorkdirError(f"{self.path}: row {i} does not exist; rerun 'annotate align --force'")
         if g != self._group:
-            table = self.file.read_row_group(g, columns=self.COLUMNS)
-            self._cols = {c: table.column(c).to_pylist() for c in self.COLUMNS}
+            self._cols = {}
             self._group = g
+        wanted = self.COLUMNS if columns is None else columns
+        missing = [c for c in wanted if c not in self._cols]
+        if missing:
+            table = self.file.read_row_group(g, columns=missing)
+            self._cols.update({c: table.column(c).combine_chunks() for c in missing})
         k = i - int(self.starts[g])
-        return {c: self._cols[c][k] for c in self.COLUMNS}
+        return {c: self._cols[c][k].as_py() for c in wanted}
 
 
 @dataclass
@@ -216,7 +221,7 @@ def frame_images(inp: EpisodeInputs, cfg: PipelineConfig, camera: str) -> Callab
         rgb = seg = None
         if rows["rgb"][f] >= 0:
             r = int(rows["rgb"][f])
-            stamp = int(reader("rgb").row(r)["stamp_ns"])
+            stamp = int(reader("rgb").row(r, ["stamp_ns"])["stamp_ns"])
 
             def rgb_fn(r: int = r) -> np.ndarray:
                 return decode_rgb(reader("rgb").row(r), f"{reader('rgb').path} row {r}")
@@ -379,9 +384,25 @@ def _voxel_means(points: np.ndarray | None, size: float) -> np.ndarray:
     if points is None or len(points) == 0:
         return np.zeros((0, 3))
     keys = np.floor(points / size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse.ravel(), points)
+    lo = keys.min(axis=0)
+    span = [int(s) for s in keys.max(axis=0) - lo + 1]
+    cells = span[0] * span[1] * span[2]
+    if not np.isfinite(points).all() or cells >= 1 << 62:  # not packable into one int64 key
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
+    else:
+        # One int64 key per cube whose order is the rows' lexicographic order (np.unique's, axis=0).
+        packed = ((keys[:, 0] - lo[0]) * span[1] + (keys[:, 1] - lo[1])) * span[2] + (keys[:, 2] - lo[2])
+        if cells <= max(4 * len(points), 1 << 16):  # linear time: a dense count over the cubes
+            counts = np.bincount(packed, minlength=cells)
+            occupied = np.flatnonzero(counts)
+            lut = np.zeros(cells, dtype=np.intp)
+            lut[occupied] = np.arange(len(occupied))
+            inverse, counts = lut[packed], counts[occupied]
+        else:
+            _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    # bincount sums in point order, as np.add.at does: the same float64 sums, bit for bit.
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)], axis=1)
     return sums / counts[:, None]
 
 

@@ -667,9 +667,34 @@ def _encode_raw_rgb(cv2: Any, r: dict[str, Any], where: Path) -> bytes:
     return bytes(buf)
 
 
+def _depth_is_mm_already(t: pa.Table, cam: CameraPlan) -> bool:
+    """True when every depth payload of ``t`` is already what ``depth_to_mm`` would make of it: 16-bit
+    millimetres (``depth_scale`` 0.001), rows without padding, of the episode's shape; then the bytes are
+    passed through as they are (no Python-level copy per frame)."""
+    if cam.depth_encoding != DEPTH_RAW or abs(cam.depth_scale - 0.001) >= 1e-12 or t.num_rows == 0:
+        return False
+    ok = t.column("data").is_valid()
+    if not pc.any(ok).as_py():
+        return False
+    sub = t.filter(ok)
+    w = sub.column("width").cast(pa.int64())
+    h = sub.column("height").cast(pa.int64())
+    step = sub.column("step").cast(pa.int64())
+    checks = [
+        pc.not_equal(pc.utf8_lower(sub.column("encoding")), "32fc1"),
+        pc.or_(pc.equal(step, 0), pc.equal(step, pc.multiply(w, 2))),
+        pc.equal(pc.binary_length(sub.column("data")).cast(pa.int64()), pc.multiply(pc.multiply(w, h), 2)),
+    ]
+    if cam.depth_shape:
+        checks += [pc.equal(h, cam.depth_shape[0]), pc.equal(w, cam.depth_shape[1])]
+    return all(bool(pc.all(c.fill_null(False)).as_py()) for c in checks)
+
+
 def _depth(fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan) -> pa.Array:
     rows = _rows(frames, column, sl)
     t = fetcher.take(rows)
+    if _depth_is_mm_already(t, cam):
+        return t.column("data").combine_chunks()
     out: list[bytes | None] = []
     for r in t.to_pylist():
         if r["data"] is None:
