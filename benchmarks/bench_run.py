@@ -49,17 +49,17 @@ def least_work(logs: list[Path], out: Path, zstd_level: int, topics: set[str] | 
 
     t0 = time.perf_counter()
     for i, log in enumerate(logs):
-        topics, times, payloads = [], [], []
+        names, times, payloads = [], [], []
         with open(log, "rb") as fh:
             for _schema, channel, message in make_reader(fh).iter_messages(
                 topics=sorted(topics) if topics is not None else None
             ):
-                topics.append(channel.topic)
+                names.append(channel.topic)
                 times.append(message.log_time)
                 payloads.append(message.data)
         table = pa.table(
             {
-                "topic": topics,
+                "topic": names,
                 "log_time_ns": pa.array(times, pa.int64()),
                 "data": pa.array(payloads, pa.binary()),
             }

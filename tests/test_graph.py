@@ -119,6 +119,13 @@ def test_default_centroid_mode_meets_the_accuracy_bar_and_beats_the_centre_pixel
     c_med, c_p95, _ = _errors_mm(centre, episode, False)
     med, p95, _ = _errors_mm(work, episode, False)
     assert c_med >= 2 * med and c_med > 12.0, (c_med, med)
+    # Camera only (held-object rule off): carried objects, partly hidden by the hand, are completed
+    # from their silhouette. The median meets the bar; the p95 does not yet (a pepper whose far half is
+    # behind the hand while it is lifted: ~30 mm), so only the median is held to it here.
+    cam, _ = _copy(work.root, tmp_path / "camera_only")
+    run_stage("graph", episode, _cfg(grasp_radius_m=0.0), cam, force=True)
+    m_med, m_p95, n = _errors_mm(cam, episode, True)
+    assert n >= 30 and m_med <= MEDIAN_MM, (m_med, m_p95)
 
 
 @pytest.mark.slow

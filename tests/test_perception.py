@@ -133,6 +133,36 @@ def test_centroid_flat_disc_gets_no_spurious_push_back() -> None:
     assert np.linalg.norm(np.asarray(est.point_cam) - c) < 0.006
 
 
+@pytest.mark.parametrize("size", [(160, 120), (320, 240)])
+def test_centroid_completes_objects_partly_hidden_by_a_nearer_occluder(size: tuple[int, int]) -> None:
+    """An ellipsoid partly behind a nearer bar (a finger, a hand) in front of a far background: the visible
+    points' mean is pulled towards the visible part; the completed centre is not."""
+    w, h = size
+    K = camera(w, h)
+    rng = np.random.default_rng(7)
+    err, mean_err, occluded = [], [], []
+    for _ in range(30):
+        c, R, _ = random_scene(rng)
+        a = rng.uniform(0.02, 0.06, 3)
+        ang = rng.uniform(0, 2 * np.pi)
+        bar = (c * 0.88 + np.array([np.cos(ang), np.sin(ang), 0.0]) * a.max() * rng.uniform(0.3, 0.8),
+               rpy_to_matrix([0.0, 0.0, ang]), np.array([0.015, 0.08, 0.01]))
+        depth_m, ids = raycast(K, w, h, [(c, R, a), bar], (np.array([0.0, 0.0, 1.0]), 1.5))
+        depth = decode_depth(as_logged_16uc1(depth_m), 0.001)
+        mask = ids == 1
+        if mask.sum() < 6:
+            continue
+        est = estimate_point(depth, K, box_of_mask(mask), mask, "centroid", 0.1, 5.0)
+        assert est.valid, est.reason
+        rows, cols = np.nonzero(mask)
+        err.append(float(np.linalg.norm(np.asarray(est.point_cam) - c)))
+        mean_err.append(float(np.linalg.norm(backproject(cols, rows, depth[rows, cols], K).mean(axis=0) - c)))
+        occluded.append(est.occluded)
+    assert len(err) >= 25 and float(np.median(occluded)) > 0.2  # the bar does hide a good part of them
+    assert float(np.median(err)) < 0.006 and float(np.percentile(err, 95)) < 0.012, (np.median(err), err)
+    assert float(np.median(mean_err)) > 4 * float(np.median(err))
+
+
 def test_box_only_detections_use_the_depth_foreground() -> None:
     w, h = 320, 240
     K = camera(w, h)

@@ -18,7 +18,12 @@ Depth modes (``[graph] depth``):
   the projected area uniformly). With ``z_c`` the mean's depth and ``z_s`` the surface depth under the
   mean's pixel, the centre is at depth ``z_s + 3 (z_c − z_s)`` on that ray. The correction needs no
   object model or size (a flat plate gets ~0, a ball 2/3 of its radius) and is capped by the points'
-  lateral extent. Without a mask, the mask is the depth foreground inside the box.
+  lateral extent. Without a mask, the mask is the depth foreground inside the box. A view partly
+  hidden by something nearer (``occluded`` > ``AMODAL_MIN_OCCLUDED``: a hand holding the object)
+  has its visible mean pulled towards the visible part; its centre is then completed from the outline
+  the object shows where it meets something farther (an ellipse fit to that silhouette) and a fit of
+  the ellipsoid's visible-surface profile to the visible depth (``_amodal_centre``), still with no
+  object size; when the outline does not determine an ellipse, the corrected mean stands.
 
 Invalid depth (zero, NaN, out of [min, max]) never yields a point at the origin: the estimate is
 returned with ``valid=False``, NaN coordinates and a reason.
@@ -81,7 +86,8 @@ def mask_nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a detection's mask covers a small part of a full-image array."""
     rows = np.flatnonzero(mask.any(axis=1))
     if rows.size == 0:
-        return np.nonzero(mask)
+        empty_r, empty_c = np.nonzero(mask)
+        return empty_r, empty_c
     r0, r1 = rows[0], rows[-1] + 1
     band = mask[r0:r1]
     cols = np.flatnonzero(band.any(axis=0))
@@ -235,6 +241,10 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
     z = z_s + correction if correction > 0.0 else z_c
     p = ray * z
     occ = occluded_fraction(depth, mask, min_depth, max_depth)
+    if occ > AMODAL_MIN_OCCLUDED and len(pts) > 1:  # partly hidden: the visible mean is pulled off-centre
+        centre = _amodal_centre(depth, K, mask, min_depth, max_depth, rows, cols, pts)
+        if centre is not None:
+            p, z = centre, float(centre[2])
     return DepthEstimate((float(p[0]), float(p[1]), float(p[2])), float(z), True, "", int(len(d)), pts, occ)
 
 
@@ -287,3 +297,72 @@ def _surface_depth(depth: np.ndarray, mask: np.ndarray, u: float, v: float, min_
             return float((1 - b) * ((1 - a) * quad[0, 0] + a * quad[0, 1]) + b * ((1 - a) * quad[1, 0] + a * quad[1, 1]))
     k = int(np.argmin((cols - u) ** 2 + (rows - v) ** 2))
     return float(d[k])
+
+
+# ``centroid`` mode, partly hidden objects (``occluded`` above this): the centre of the object's whole
+# silhouette, completed from the outline it shows where it meets something farther (its own edge).
+AMODAL_MIN_OCCLUDED = 0.05
+# At least this many silhouette points for the ellipse fit, and at most this fraction of the mask's
+# pixels outside the fitted ellipse (by more than AMODAL_OUTSIDE in normalised radius) for it to stand.
+AMODAL_MIN_POINTS = 12
+AMODAL_MAX_OUTSIDE = 0.05
+AMODAL_OUTSIDE = 1.3
+
+
+def silhouette_points(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray:
+    """Sub-pixel points (N, 2) in K's convention on the mask's outline where the object meets something
+    not nearer (by ``OCCLUSION_STEP_M``) with valid depth: the object's own silhouette, not an occluder's
+    edge, the image border or a hole in the depth."""
+    h, w = mask.shape
+    rows, cols = mask_nonzero(mask)
+    d0 = depth[rows, cols].astype(np.float64)
+    out = []
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        r2, c2 = rows + dy, cols + dx
+        inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+        r2, c2 = np.clip(r2, 0, h - 1), np.clip(c2, 0, w - 1)
+        nd = depth[r2, c2].astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            edge = inside & ~mask[r2, c2] & valid_depth(nd, min_depth, max_depth) & ~(nd < d0 - OCCLUSION_STEP_M)
+        out.append(np.stack([cols[edge] + 0.5 * dx, rows[edge] + 0.5 * dy], axis=1))
+    return np.concatenate(out).astype(np.float64)
+
+
+def _amodal_centre(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
+                   rows: np.ndarray, cols: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
+    """The centre (camera frame) of a convex, roughly ellipsoidal object partly hidden by something nearer,
+    or None when its visible outline does not determine one.
+
+    The silhouette of an ellipsoid is an ellipse: fit one (``cv2.fitEllipseDirect``) to the points where
+    the object's own outline shows (``silhouette_points``); its centre is the object's in the image. Along
+    the ray through it, an ellipsoid's visible surface at normalised silhouette radius ρ lies at
+    ``t0 + a·Δu + b·Δv − c·√(1 − ρ²)`` (the chords' midpoints lie on a plane; exact under orthographic
+    viewing): a linear least-squares fit to the visible points gives the centre's distance t0, with no
+    object size, from whatever part of the object is visible.
+    """
+    import cv2
+
+    sil = silhouette_points(depth, mask, min_depth, max_depth)
+    if len(sil) < AMODAL_MIN_POINTS:
+        return None
+    (u0, v0), (ew, eh), ang = cv2.fitEllipseDirect(sil.astype(np.float32))
+    if not (np.isfinite([u0, v0, ew, eh, ang]).all() and ew > 0 and eh > 0):
+        return None
+    t = math.radians(ang)
+    du, dv = cols - u0, rows - v0
+    x = (du * math.cos(t) + dv * math.sin(t)) / (ew / 2)
+    y = (-du * math.sin(t) + dv * math.cos(t)) / (eh / 2)
+    rho2 = x * x + y * y
+    if float(np.mean(rho2 > AMODAL_OUTSIDE ** 2)) > AMODAL_MAX_OUTSIDE:
+        return None  # the visible pixels do not fit inside the ellipse: not one convex object's outline
+    ray = backproject(np.array([u0]), np.array([v0]), np.array([1.0]), K)[0]
+    ray /= np.linalg.norm(ray)
+    A = np.stack([np.ones_like(du), du, dv, -np.sqrt(np.clip(1.0 - rho2, 0.0, 1.0))], axis=1)
+    along = pts @ ray
+    (t0, _, _, c), *_ = np.linalg.lstsq(A, along, rcond=None)
+    # The centre lies behind the visible surface, and no deeper than the silhouette is wide.
+    half_width = 0.5 * max(ew, eh) * float(np.median(pts[:, 2])) / K[0, 0]
+    if not (np.isfinite(t0) and 0.0 <= c <= 3.0 * half_width
+            and float(along.min()) <= t0 <= float(along.max()) + 3.0 * half_width):
+        return None
+    return np.asarray(ray * t0, dtype=np.float64)

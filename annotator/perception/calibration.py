@@ -27,7 +27,7 @@ import numpy as np
 
 from annotator.config import PipelineConfig
 from annotator.kinematics import invert_transform, transform_points
-from annotator.perception.backprojection import project
+from annotator.perception.backprojection import mask_nonzero, project
 
 # A median distance above this fraction of the image diagonal is flagged "CHECK".
 FLAG_FRACTION = 0.03
@@ -76,7 +76,7 @@ def _side(name: str) -> str | None:
 
 def gripper_pixel(mask: np.ndarray) -> np.ndarray | None:
     """The silhouette's centroid (K coordinates), or None when it is empty."""
-    rows, cols = np.nonzero(mask)
+    rows, cols = mask_nonzero(mask)
     if rows.size == 0:
         return None
     return np.array([cols.mean(), rows.mean()], dtype=np.float64)

@@ -62,15 +62,6 @@ def box_of_mask(mask: np.ndarray) -> tuple[float, float, float, float]:
     return float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1)
 
 
-def _present_ids(seg: np.ndarray) -> set[int]:
-    """The ids in a segmentation image: a linear-time count for small non-negative ids, else np.unique."""
-    if seg.size and seg.dtype.kind in "iu":
-        lo, hi = int(seg.min()), int(seg.max())
-        if lo >= 0 and hi < 1 << 20:
-            return set(np.flatnonzero(np.bincount(seg.ravel(), minlength=hi + 1)).tolist())
-    return set(np.unique(seg).tolist())
-
-
 def _clip_box(b: Sequence[float], w: int, h: int) -> tuple[float, float, float, float]:
     x1, y1, x2, y2 = (float(v) for v in b)
     x1, x2 = min(max(x1, 0.0), w), min(max(x2, 0.0), w)
@@ -112,14 +103,13 @@ class SimDetector:
             return []
         seg = image.segmentation()
         h, w = seg.shape
-        present = _present_ids(seg)
         out: list[Detection] = []
         rng = self._rng(image.frame_index) if self._noisy() else None
         n = self.noise
         for i in self.order:
-            if i not in present:
+            mask = seg == i  # one pass per wanted id: cheaper than listing every id in the image
+            if not mask.any():
                 continue
-            mask = seg == i
             box = box_of_mask(mask)
             score = 1.0
             if rng is not None and n is not None:

@@ -18,6 +18,7 @@ estimate of its latest clear view when its visible points have not moved (``keep
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -189,16 +190,26 @@ def load_episode(episode: str, cfg: PipelineConfig, work: Workdir) -> EpisodeInp
 # ----------------------------------------------------------------------------- per-frame images
 @dataclass(frozen=True)
 class FrameImages:
-    depth: np.ndarray | None
     stamp_ns: int
     width: int
     height: int
     rgb: Callable[[], np.ndarray] | None
     segmentation: Callable[[], np.ndarray] | None
+    # Decodes the depth image (None: no depth at this frame); ``depth`` calls it once, when first read.
+    depth_fn: Callable[[], np.ndarray] | None = None
+
+    @functools.cached_property
+    def depth(self) -> np.ndarray | None:
+        """(H, W) float32 metres, or None."""
+        return self.depth_fn() if self.depth_fn is not None else None
+
+
+# Depth encodings whose decoded shape is the row's (height, width): decoded only when read.
+_RAW_DEPTH = ("16uc1", "mono16", "32fc1")
 
 
 def frame_images(inp: EpisodeInputs, cfg: PipelineConfig, camera: str) -> Callable[[int], FrameImages]:
-    """A function frame position -> the camera's decoded depth and lazy colour / segmentation."""
+    """A function frame position -> the camera's depth, colour and segmentation, each decoded when read."""
     from annotator.perception.images import decode_depth, decode_ids, decode_rgb
 
     cam = cfg.cameras[camera]
@@ -211,13 +222,25 @@ def frame_images(inp: EpisodeInputs, cfg: PipelineConfig, camera: str) -> Callab
         return readers[kind]
 
     def get(f: int) -> FrameImages:
-        depth = None
+        depth_fn = None
         stamp = int(inp.stamp_ns[f])
         w, h = inp.sizes.get(camera, (0, 0))
         if rows["depth"][f] >= 0:
-            rec = reader("depth").row(int(rows["depth"][f]))
-            depth = decode_depth(rec, cam.depth_scale, f"{reader('depth').path} row {rows['depth'][f]}")
-            stamp, h, w = int(rec["stamp_ns"]), depth.shape[0], depth.shape[1]
+            i = int(rows["depth"][f])
+
+            def depth_fn(i: int = i) -> np.ndarray:
+                return decode_depth(reader("depth").row(i), cam.depth_scale, f"{reader('depth').path} row {i}")
+
+            head = reader("depth").row(i, ["stamp_ns", "encoding", "width", "height"])
+            stamp = int(head["stamp_ns"])
+            if str(head["encoding"]).lower() in _RAW_DEPTH:
+                h, w = int(head["height"]), int(head["width"])
+            else:  # compressed: the shape is the decoded image's
+                depth = depth_fn()
+                h, w = depth.shape
+
+                def depth_fn(depth: np.ndarray = depth) -> np.ndarray:  # type: ignore[misc]
+                    return depth
         rgb = seg = None
         if rows["rgb"][f] >= 0:
             r = int(rows["rgb"][f])
@@ -234,7 +257,7 @@ def frame_images(inp: EpisodeInputs, cfg: PipelineConfig, camera: str) -> Callab
                 return decode_ids(reader("segmentation").row(s), f"{reader('segmentation').path} row {s}")
 
             seg = seg_fn
-        return FrameImages(depth, stamp, w, h, rgb, seg)
+        return FrameImages(stamp, w, h, rgb, seg, depth_fn)
 
     return get
 

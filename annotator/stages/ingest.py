@@ -249,8 +249,13 @@ class StreamWriter:
             self.flush()
 
     def _row_image(self, log: Path, msg: Any) -> dict[str, Any]:
-        data = _bytes(msg.data)
+        raw = msg.data
         where = f"{log}: topic {self.plan.topic}"
+        # A raw Image's pixels stay a (read-only: its buffer cannot be reused) numpy view until the flush
+        # copies them once into the Arrow column.
+        data: Any = (raw if isinstance(raw, np.ndarray) and raw.dtype == np.uint8 and raw.ndim == 1
+                     and not raw.flags.writeable and msg.__msgtype__ != "sensor_msgs/msg/CompressedImage"
+                     else _bytes(raw))
         if msg.__msgtype__ == "sensor_msgs/msg/CompressedImage":
             got = compressed_encoding(str(msg.format), data)
             if got is None:
@@ -316,7 +321,9 @@ class StreamWriter:
         out = []
         for f in self.schema:
             values = self.cols[f.name]
-            if (
+            if f.name == "data" and any(isinstance(v, np.ndarray) for v in values):
+                out.append(_binary_array(values, f.type))
+            elif (
                 f.name in ("position", "velocity", "effort", "orientation_xyzw")
                 and values
                 and isinstance(values[0], np.ndarray)
@@ -340,6 +347,20 @@ class StreamWriter:
     def close(self) -> None:
         self.flush()
         self._writer.close()
+
+
+def _binary_array(values: list[Any], typ: Any) -> Any:
+    """A binary Arrow array of byte strings / uint8 arrays, copied once (what ``pa.array`` makes of the bytes)."""
+    import pyarrow as pa
+
+    parts = [np.frombuffer(v, dtype=np.uint8) if not isinstance(v, np.ndarray) else v.reshape(-1) for v in values]
+    lengths = np.fromiter((len(v) for v in parts), dtype=np.int64, count=len(parts))
+    if not pa.types.is_binary(typ) or int(lengths.sum()) >= 2**31 - 1:  # int32 offsets: let Arrow decide
+        return pa.array([v.tobytes() if isinstance(v, np.ndarray) else v for v in values], type=typ)
+    offsets = np.zeros(len(parts) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.uint8)
+    return pa.Array.from_buffers(typ, len(parts), [None, pa.py_buffer(offsets), pa.py_buffer(flat)])
 
 
 def _list_array(values: list[np.ndarray], typ: Any) -> Any:

@@ -207,6 +207,8 @@ class RowFetcher:
             sel = valid & (rows >= self.starts[g]) & (rows < self.starts[g + 1])
             offsets[sel] = rows[sel] - self.starts[g] + base
             base += int(self.starts[g + 1] - self.starts[g])
+        if valid.all() and len(rows) and np.array_equal(offsets, np.arange(offsets[0], offsets[0] + len(rows))):
+            return table.slice(int(offsets[0]), len(rows))  # consecutive rows: no copy
         idx = pa.array(offsets, mask=~valid)
         return table.take(idx)
 
@@ -673,21 +675,20 @@ def _depth_is_mm_already(t: pa.Table, cam: CameraPlan) -> bool:
     passed through as they are (no Python-level copy per frame)."""
     if cam.depth_encoding != DEPTH_RAW or abs(cam.depth_scale - 0.001) >= 1e-12 or t.num_rows == 0:
         return False
-    ok = t.column("data").is_valid()
-    if not pc.any(ok).as_py():
+    if t.column("data").null_count == t.num_rows:
         return False
-    sub = t.filter(ok)
-    w = sub.column("width").cast(pa.int64())
-    h = sub.column("height").cast(pa.int64())
-    step = sub.column("step").cast(pa.int64())
+    # Null rows (frames without depth) are null in every column: their checks are null and pass.
+    w = t.column("width").cast(pa.int64())
+    h = t.column("height").cast(pa.int64())
+    step = t.column("step").cast(pa.int64())
     checks = [
-        pc.not_equal(pc.utf8_lower(sub.column("encoding")), "32fc1"),
+        pc.not_equal(pc.utf8_lower(t.column("encoding")), "32fc1"),
         pc.or_(pc.equal(step, 0), pc.equal(step, pc.multiply(w, 2))),
-        pc.equal(pc.binary_length(sub.column("data")).cast(pa.int64()), pc.multiply(pc.multiply(w, h), 2)),
+        pc.equal(pc.binary_length(t.column("data")).cast(pa.int64()), pc.multiply(pc.multiply(w, h), 2)),
     ]
     if cam.depth_shape:
         checks += [pc.equal(h, cam.depth_shape[0]), pc.equal(w, cam.depth_shape[1])]
-    return all(bool(pc.all(c.fill_null(False)).as_py()) for c in checks)
+    return all(bool(pc.all(c.fill_null(True)).as_py()) for c in checks)
 
 
 def _depth(fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan) -> pa.Array:
