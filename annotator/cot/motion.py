@@ -16,12 +16,13 @@ Pure functions over the typed views of ``inputs``:
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from annotator.config import CotConfig
-from annotator.cot.inputs import EpisodeInputs, Vec3
+from annotator.cot.inputs import EpisodeInputs, FrameView, Vec3
 
 # How many of the latest valid detections before a closing are averaged (median) for an object's position.
 _POSITION_SAMPLES = 5
@@ -102,10 +103,10 @@ def gripper_intervals(finger: np.ndarray, closed_below: float, open_above: float
     return out
 
 
-def object_position_before(inputs: EpisodeInputs, label: str, frame: int) -> Vec3 | None:
-    """Median of the latest valid 3D detections of ``label`` at or before ``frame``."""
+def _median_position(frames: Iterable[FrameView], label: str) -> Vec3 | None:
+    """Median of the first ``_POSITION_SAMPLES`` valid 3D detections of ``label`` in ``frames``."""
     pts = []
-    for f in reversed(inputs.frames[: frame + 1]):
+    for f in frames:
         d = f.best(label)
         if d is not None and d.point_base is not None:
             pts.append(d.point_base)
@@ -115,6 +116,11 @@ def object_position_before(inputs: EpisodeInputs, label: str, frame: int) -> Vec
         return None
     m = np.median(np.asarray(pts), axis=0)
     return (float(m[0]), float(m[1]), float(m[2]))
+
+
+def object_position_before(inputs: EpisodeInputs, label: str, frame: int) -> Vec3 | None:
+    """Median of the latest valid 3D detections of ``label`` at or before ``frame``."""
+    return _median_position(reversed(inputs.frames[: frame + 1]), label)
 
 
 def _graspable(inputs: EpisodeInputs, until: int, cot: CotConfig) -> list[str]:
@@ -155,17 +161,7 @@ def _ee_near(inputs: EpisodeInputs, arm: int, frame: int) -> Vec3 | None:
 
 def _start_position(inputs: EpisodeInputs, label: str) -> Vec3 | None:
     """Median of the first valid 3D detections of ``label`` in the episode."""
-    pts = []
-    for f in inputs.frames:
-        d = f.best(label)
-        if d is not None and d.point_base is not None:
-            pts.append(d.point_base)
-            if len(pts) == _POSITION_SAMPLES:
-                break
-    if not pts:
-        return None
-    m = np.median(np.asarray(pts), axis=0)
-    return (float(m[0]), float(m[1]), float(m[2]))
+    return _median_position(inputs.frames, label)
 
 
 def side_arm(inputs: EpisodeInputs, label: str) -> str:
