@@ -534,9 +534,18 @@ def test_view_before_graph_poses_cameras_by_kinematics(staged_work: Any, tmp_pat
     assert temporal_rows(got["/world/cameras/left_wrist"]) > 0
     head = by_frame(got["/world/cameras/head"], "Transform3D:translation")
     assert len({tuple(np.round(np.ravel(v), 6)) for v in head.values()}) == 1  # fixed on the torso
-    # ingest alone: the reference camera's images define the frames, the 150 Hz streams are all there
+    # the wrist camera moves, posed by FK exactly where the graph stage poses it
     import pyarrow.parquet as pq
 
+    graph_rows = pq.read_table(work.stage_dir(work.episodes()[0], "graph") / "graph.parquet",
+                               columns=["frame_index", "camera_poses"]).to_pylist()
+    truth = {r["frame_index"]: next(np.asarray(c["T_base_cam"]).reshape(4, 4)[:3, 3]
+                                    for c in r["camera_poses"] if c["camera"] == "left_wrist") for r in graph_rows}
+    wrist = by_frame(got["/world/cameras/left_wrist"], "Transform3D:translation")
+    assert len(wrist) > 10 and len({tuple(np.round(np.ravel(v), 4)) for v in wrist.values()}) > 1
+    for f, v in wrist.items():
+        np.testing.assert_allclose(np.ravel(v), truth[f], atol=1e-5)
+    # ingest alone: the reference camera's images define the frames, the 150 Hz streams are all there
     episode = work.episodes()[0]
     shutil.rmtree(Workdir(tmp_work).stage_dir(episode, "align"))
     got = read_rrd(view_episode(ViewOptions(work=tmp_work, save=tmp_path / "i.rrd")))  # type: ignore[arg-type]

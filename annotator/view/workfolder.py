@@ -111,67 +111,40 @@ def _nearest(stamps: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.where(np.abs(stamps[hi] - t) < np.abs(stamps[lo] - t), hi, lo).astype(np.int64)
 
 
-def _camera_k(info: dict[str, Any], cam: str, cfg: PipelineConfig) -> tuple[np.ndarray, int, int]:
+def _camera_k(info: dict[str, Any], cam: str) -> tuple[np.ndarray, int, int]:
+    """K, width, height from ingest/camera_info.json (ingest fills it from CameraInfo or the config)."""
+    from annotator.errors import GeometryError
+    from annotator.perception.backprojection import intrinsics_matrix
+
     ci = info.get(cam)
-    if ci and len(ci.get("K", [])) == 9:
-        return np.asarray(ci["K"], dtype=np.float64).reshape(3, 3), int(ci["width"]), int(ci["height"])
-    intr = cfg.cameras[cam].intrinsics
-    if intr:
-        fx, fy, cx, cy = intr
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), int(round(2 * cx)), int(round(2 * cy))
-    raise WorkdirError(f"camera_info.json: camera '{cam}' has no intrinsics; set [cameras.{cam}] intrinsics")
+    if not ci:
+        raise GeometryError(f"camera_info.json: camera '{cam}' has no entry; rerun 'annotate ingest'")
+    return intrinsics_matrix(ci, f"camera_info.json: camera '{cam}'"), int(ci["width"]), int(ci["height"])
 
 
-def fk_camera_poses(
-    urdf: Path, joints: tuple[str, ...], state: np.ndarray, base: str, frames: dict[str, str]
+def kinematic_camera_poses(
+    cfg: PipelineConfig, tf_static: list[dict[str, Any]], state: np.ndarray | None, cameras: dict[str, str]
 ) -> dict[str, np.ndarray]:
-    """T_base_<frame> per row of ``state`` for camera frames that are URDF links (yourdfpy FK)."""
-    import yourdfpy
+    """T_base_cam (F, 4, 4) for cameras posed before the graph stage has run, through the graph stage's
+    own resolution (``kinematics.resolve_mount``: /tf_static up to a URDF link, then forward
+    kinematics). A camera that cannot be posed is left out: the graph stage reports why."""
+    from annotator.errors import AnnotatorError
+    from annotator.kinematics import RobotModel, camera_poses, resolve_mount
 
     try:
-        model = yourdfpy.URDF.load(
-            str(urdf), load_meshes=False, build_collision_scene_graph=False, load_collision_meshes=False
-        )
-    except Exception:  # an unusable URDF: poses stay unknown, the graph stage reports it
+        model = RobotModel.from_config(cfg.robot)
+    except AnnotatorError:
         return {}
-    links = set(model.link_map)
-    cams = {cam: frame for cam, frame in frames.items() if frame in links and base in links}
-    if not cams:
-        return {}
-    actuated = set(model.actuated_joint_names)
-    out = {cam: np.full((state.shape[0], 4, 4), np.nan) for cam in cams}
-    for i, q in enumerate(state):
-        if not np.all(np.isfinite(q)):
+    out: dict[str, np.ndarray] = {}
+    for cam, frame in cameras.items():
+        try:
+            mount = resolve_mount(model, tf_static, frame)
+            if model.is_static(mount.link):
+                out[cam] = camera_poses(model, mount, np.zeros(len(cfg.robot.joints)))[0]
+            elif state is not None:
+                out[cam] = camera_poses(model, mount, state)
+        except AnnotatorError:
             continue
-        model.update_cfg({j: float(v) for j, v in zip(joints, q, strict=True) if j in actuated})
-        for cam, frame in cams.items():
-            out[cam][i] = model.get_transform(frame_to=frame, frame_from=base)
-    return out
-
-
-def _static_camera_poses(
-    tf_static: list[dict[str, Any]], base: str, frames: dict[str, str]
-) -> dict[str, np.ndarray]:
-    """T_base_cam for cameras whose frame hangs off the base frame through /tf_static alone."""
-    from scipy.spatial.transform import Rotation
-
-    parent = {t["child"]: t for t in tf_static}
-    out = {}
-    for cam, frame in frames.items():
-        T = np.eye(4)
-        cur = frame
-        for _ in range(64):
-            if cur == base:
-                out[cam] = T
-                break
-            t = parent.get(cur)
-            if t is None:
-                break
-            step = np.eye(4)
-            step[:3, :3] = Rotation.from_quat(t["rotation_xyzw"]).as_matrix()
-            step[:3, 3] = t["translation"]
-            T = step @ T
-            cur = t["parent"]
     return out
 
 
@@ -323,12 +296,9 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         graph = GraphView(frames=np.asarray(gframes, dtype=np.int64), graphs=tuple(graphs))
     frames_of = {cam: c.frame for cam, c in cfg.cameras.items()}
     missing = {cam: f for cam, f in frames_of.items() if cam not in poses}
-    if missing:
-        for cam, T in _static_camera_poses(tf_static, cfg.robot.base_frame, missing).items():
-            poses[cam] = np.broadcast_to(T, (frame_index.shape[0], 4, 4)).copy()
-        missing = {cam: f for cam, f in missing.items() if cam not in poses}
-    if missing and state is not None:
-        poses.update(fk_camera_poses(cfg.robot.urdf, joints, state, cfg.robot.base_frame, missing))
+    if missing:  # before the graph stage: pose the cameras the way it will
+        for cam, T in kinematic_camera_poses(cfg, tf_static, state, missing).items():
+            poses[cam] = T if T.ndim == 3 else np.broadcast_to(T, (frame_index.shape[0], 4, 4)).copy()
 
     # ---------------------------------------------------------------- cameras
     cameras: list[CameraView] = []
@@ -337,7 +307,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         rgb_path = streams / f"{cam}.rgb.parquet"
         if rgb_rows is None or not rgb_path.is_file():
             continue
-        K, w, h = _camera_k(info, cam, cfg)
+        K, w, h = _camera_k(info, cam)
         have = np.nonzero(rgb_rows >= 0)[0]
         images, media = _images(rgb_path, rgb_rows[have])
         depth_frames: np.ndarray | None = None
