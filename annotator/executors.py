@@ -193,10 +193,10 @@ def process_episode(log: Path, cfg: PipelineConfig, work_root: Path) -> EpisodeO
     buf = io.StringIO()
     try:
         with _captured() as buf:
-            already = work.done_record(episode, "ingest") is not None
             results = list(ingest_logs([log], cfg, work))
         secs["ingest"] = round(time.perf_counter() - t0, 3)
-        stages["ingest"] = "skipped" if already and all(st.get("skipped") for _, st in results) else "done"
+        # ingest reports `skipped` when the episode's marker was already current
+        stages["ingest"] = "skipped" if results and all(st.get("skipped") for _, st in results) else "done"
         _write_log(work, episode, "ingest", f"{buf.getvalue()}{log}: {stages['ingest']}: {results}\n")
         for ep, _stats in results:
             for stage in EPISODE_STAGES:
