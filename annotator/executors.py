@@ -438,10 +438,12 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
         raise ConfigError(f"{both[0]} and {both[1]} map to the same episode id '{name}'; rename one of them")
     outcomes: list[EpisodeOutcome] = []
     bar = _Progress(work, ids)
+    shards = _ShardFeed(work, cfg, opts, sorted(ids))
 
     def on_done(outcome: EpisodeOutcome) -> None:
         outcomes.append(outcome)
         bar.episode(outcome)
+        shards.offer(outcome)
 
     try:
         if opts.executor == "local":
@@ -449,16 +451,66 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
         else:
             _run_ray(logs, cfg, opts, on_done, bar.poll)
         outcomes.sort(key=lambda o: o.episode)
-        complete = [o.episode for o in outcomes if o.ok]
-        summary: dict[str, Any] = {}
-        if complete and (opts.include_failed or len(complete) == len(outcomes)):
-            from annotator.stages.shard import build_shards
-
-            remove_stale_temporaries(opts.out.parent, prefix=f".{opts.out.name}.")
-            summary = build_shards(work, cfg, complete, opts.out)
+        summary = shards.finish()
     finally:
+        shards.close()
         bar.close()
     return RunResult(tuple(outcomes), summary, time.perf_counter() - t0)
+
+
+class _ShardFeed:
+    """Builds the shards while the episodes run: each complete episode goes to one ShardBuilder on a
+    background thread as soon as it and every episode before it (in episode order) have finished, so
+    the shard writes overlap the remaining episodes. The shards equal ``build_shards`` over the complete
+    episodes: a failed episode is left out (``include_failed``) or stops the build (no shards)."""
+
+    def __init__(self, work: Workdir, cfg: PipelineConfig, opts: RunOptions, order: list[str]) -> None:
+        self.work, self.cfg, self.opts, self.order = work, cfg, opts, order
+        self.done: dict[str, EpisodeOutcome] = {}
+        self.next = 0
+        self.stopped = False  # a failed episode with include_failed=False: no shards
+        self.error: BaseException | None = None
+        self.builder: Any = None
+        self.thread = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="shards")
+
+    def offer(self, outcome: EpisodeOutcome) -> None:
+        self.done[outcome.episode] = outcome
+        while self.next < len(self.order) and self.order[self.next] in self.done:
+            o = self.done[self.order[self.next]]
+            self.next += 1
+            if o.ok and not self.stopped:
+                self.thread.submit(self._add, o.episode)
+            elif not o.ok and not self.opts.include_failed:
+                self.stopped = True
+
+    def _add(self, episode: str) -> None:  # on the shard thread only
+        if self.error is not None:
+            return
+        try:
+            if self.builder is None:
+                from annotator.stages.shard import ShardBuilder
+
+                remove_stale_temporaries(self.opts.out.parent, prefix=f".{self.opts.out.name}.")
+                self.builder = ShardBuilder(self.work, self.cfg, self.opts.out).__enter__()
+            self.builder.add(episode)
+        except BaseException as err:  # re-raised by finish(), in the calling thread
+            self.error = err
+
+    def finish(self) -> dict[str, Any]:
+        """Wait for the shard thread; rename the shards into place (or drop them); the summary."""
+        self.thread.shutdown(wait=True)
+        if self.error is not None:
+            raise self.error
+        if self.builder is None or self.stopped:
+            return {}
+        summary: dict[str, Any] = self.builder.finish()
+        return summary
+
+    def close(self) -> None:
+        """After finish() or an error: nothing half-written is left behind."""
+        self.thread.shutdown(wait=True, cancel_futures=True)
+        if self.builder is not None:
+            self.builder.abort()
 
 
 # ----------------------------------------------------------------------------------- status
