@@ -369,10 +369,10 @@ def test_missing_joint_and_no_overlap_are_alignment_errors(tmp_path: Path, cfg: 
     with pytest.raises(AlignmentError, match=r"topic /left_wrist/depth/image_raw .* does not overlap the reference"):
         align.run(EP, cfg, work)
     # An optional stream (segmentation) without overlap is flagged, never paired.
-    make_episode(work, cfg, edit=shift("left_wrist.segmentation"))
+    make_episode(work, cfg, edit=shift("head.segmentation"))
     stats = align.run(EP, cfg, work)
-    assert not col(frames(work), "left_wrist.segmentation.valid").any()
-    assert any("/sim/left_wrist/segmentation: does not overlap" in w for w in stats["report"]["warnings"])
+    assert not col(frames(work), "head.segmentation.valid").any()
+    assert any("/sim/head/segmentation: does not overlap" in w for w in stats["report"]["warnings"])
     assert col(frames(work), "valid").any()
 
 

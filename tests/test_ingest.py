@@ -486,7 +486,9 @@ def test_simulated_episode_against_its_ground_truth(staged_work) -> None:  # typ
     info = json.loads((ing / "camera_info.json").read_text())
     for cam, renders in sim["renders"].items():
         dropped = set(sim["dropped_frames"][cam])
-        for kind in ("rgb", "depth", "segmentation"):
+        kinds = ("rgb", "depth", "segmentation") if cam == "head" else ("rgb", "depth")  # as configured
+        assert (ing / "streams" / f"{cam}.segmentation.parquet").is_file() == (cam == "head")
+        for kind in kinds:
             t = pq.read_table(
                 ing / "streams" / f"{cam}.{kind}.parquet", columns=["width", "height", "encoding"]
             )

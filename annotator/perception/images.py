@@ -14,14 +14,20 @@ import numpy as np
 from annotator.errors import GeometryError
 
 
-def _raw(data: bytes, width: int, height: int, step: int, dtype: str, channels: int, where: str) -> np.ndarray:
+def _raw(data: bytes, width: int, height: int, step: int, dtype: str, channels: int, where: str,
+         copy: bool = True) -> np.ndarray:
+    """The pixels of a raw payload as (H, W[, C]) ``dtype``; ``copy=False``: a read-only view when the
+    rows are packed (the caller converts it anyway)."""
     item = np.dtype(dtype).itemsize * channels
     step = step or width * item
     if len(data) < step * height or step < width * item:
         raise GeometryError(f"{where}: image payload of {len(data)} bytes is too short for {width}x{height} "
                             f"(step {step}); re-ingest the log")
     rows = np.frombuffer(data, dtype=np.uint8, count=step * height).reshape(height, step)
-    arr = rows[:, : width * item].copy().view(dtype)
+    if not copy and step == width * item:
+        arr = rows.view(dtype)
+    else:
+        arr = rows[:, : width * item].copy().view(dtype)
     return arr.reshape(height, width, channels) if channels > 1 else arr.reshape(height, width)
 
 
@@ -41,9 +47,10 @@ def decode_depth(row: dict[str, Any], depth_scale: float, where: str = "depth") 
     enc = str(row["encoding"]).lower()
     data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
     if enc in ("16uc1", "mono16"):
-        return _raw(data, w, h, step, "<u2", 1, where).astype(np.float32) * np.float32(depth_scale)
+        return np.multiply(_raw(data, w, h, step, "<u2", 1, where, copy=False), np.float32(depth_scale),
+                           dtype=np.float32)
     if enc == "32fc1":
-        return _raw(data, w, h, step, "<f4", 1, where).astype(np.float32)
+        return _raw(data, w, h, step, "<f4", 1, where, copy=False).astype(np.float32)
     if enc in ("png", "16uc1; png compressed", "compresseddepth") or data[:8] == b"\x89PNG\r\n\x1a\n":
         img = _imdecode(data, cv2.IMREAD_UNCHANGED, where)
         if img.dtype != np.uint16:
@@ -59,11 +66,11 @@ def decode_ids(row: dict[str, Any], where: str = "segmentation") -> np.ndarray:
     enc = str(row["encoding"]).lower()
     data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
     if enc in ("16uc1", "mono16"):
-        return _raw(data, w, h, step, "<u2", 1, where).astype(np.int32)
+        return _raw(data, w, h, step, "<u2", 1, where, copy=False).astype(np.int32)
     if enc in ("32sc1",):
-        return _raw(data, w, h, step, "<i4", 1, where).astype(np.int32)
+        return _raw(data, w, h, step, "<i4", 1, where, copy=False).astype(np.int32)
     if enc == "mono8" or enc == "8uc1":
-        return _raw(data, w, h, step, "u1", 1, where).astype(np.int32)
+        return _raw(data, w, h, step, "u1", 1, where, copy=False).astype(np.int32)
     if enc == "png":
         return _imdecode(data, cv2.IMREAD_UNCHANGED, where).astype(np.int32)
     raise GeometryError(f"{where}: segmentation encoding '{row['encoding']}' is not supported (mono16, PNG)")

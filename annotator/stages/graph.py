@@ -68,7 +68,17 @@ class RowReader:
             table = self.file.read_row_group(g, columns=missing)
             self._cols.update({c: table.column(c).combine_chunks() for c in missing})
         k = i - int(self.starts[g])
-        return {c: self._cols[c][k].as_py() for c in wanted}
+        return {c: _binary_view(self._cols[c], k) if c == "data" else self._cols[c][k].as_py() for c in wanted}
+
+
+def _binary_view(arr: Any, k: int) -> memoryview:
+    """Value ``k`` of a binary Arrow array as a read-only view of its buffer (no copy of the payload)."""
+    import pyarrow as pa
+
+    offsets = np.frombuffer(arr.buffers()[1], dtype=np.int64 if pa.types.is_large_binary(arr.type) else np.int32)
+    lo, hi = int(offsets[arr.offset + k]), int(offsets[arr.offset + k + 1])
+    buf = arr.buffers()[2]
+    return memoryview(buf)[lo:hi] if buf is not None else memoryview(b"")
 
 
 @dataclass

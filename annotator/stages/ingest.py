@@ -45,6 +45,9 @@ INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
 TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
 STRING_TYPES = ("std_msgs/msg/String",)
 
+# Payload encodings that are compressed already (CompressedImage): stored as they are.
+ENCODED_PAYLOADS = ("jpeg", "png", "compresseddepth")
+
 SCHEMA_OF_KIND = {"image": "ingest_image", "joints": "ingest_joints", "poses": "ingest_poses"}
 
 
@@ -338,11 +341,27 @@ class StreamWriter:
         import pyarrow.parquet as pq
 
         if self._writer is None:
-            self._writer = pq.ParquetWriter(self.path, self.schema, compression="zstd")
+            self._writer = pq.ParquetWriter(self.path, self.schema, **self._options())
         if self.cols["stamp_ns"]:
             self._writer.write_table(pa.Table.from_arrays(self._arrays(), schema=self.schema))
             for v in self.cols.values():
                 v.clear()
+
+    def _options(self) -> dict[str, Any]:
+        """zstd for the small columns; an image table's payloads: as they are when already JPEG/PNG,
+        else (raw depth, segmentation) LZ4, which writes and reads 3-4x faster than zstd for ~1.6x the
+        bytes (a work-folder file, read back by the graph and shard stages; the shards use zstd).
+        No dictionary or statistics for the payloads: hashing or comparing megabytes buys nothing."""
+        if self.plan.kind != "image":
+            return {"compression": "zstd"}
+        encoded = all(str(e).lower() in ENCODED_PAYLOADS for e in self.cols["encoding"])
+        compression = {f.name: "zstd" for f in self.schema}
+        compression["data"] = "none" if encoded and self.cols["encoding"] else "lz4"
+        return {
+            "compression": compression,
+            "use_dictionary": ["frame_id", "encoding"],
+            "write_statistics": ["stamp_ns", "log_time_ns"],
+        }
 
     def close(self) -> None:
         self.flush()
