@@ -15,7 +15,8 @@ that function runs:
 A failed episode is recorded (``W/status/<episode>.<stage>.failed.json`` with the one-line reason,
 ``W/logs/<episode>.<stage>.log`` with what the stage printed and, for a bug, the traceback) and does not
 stop the others; shards are then built from the complete episodes (``include_failed=False``: no shards)
-and the run exits non-zero.
+and the run exits non-zero. The shards are written while the episodes run (``_ShardFeed``): each
+complete episode is appended, in episode order, as soon as every episode before it has finished.
 
 One progress bar counts episode-stages (and the shard build) over the whole run; it advances as the
 stage logs appear in the work folder, so it works the same for both executors.

@@ -214,7 +214,7 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
         what = "in the box"
     else:
         what = "in the mask"
-    rows, cols = mask_nonzero(mask)
+    rows, cols = nz = mask_nonzero(mask)
     d = depth[rows, cols].astype(np.float64)
     ok = valid_depth(d, min_depth, max_depth)
     if not ok.any():
@@ -240,9 +240,9 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
     correction = min(correction, 3.0 * half_extent) if len(pts) > 1 else 0.0
     z = z_s + correction if correction > 0.0 else z_c
     p = ray * z
-    occ = occluded_fraction(depth, mask, min_depth, max_depth)
+    occ = occluded_fraction(depth, mask, min_depth, max_depth, nz)
     if occ > AMODAL_MIN_OCCLUDED and len(pts) > 1:  # partly hidden: the visible mean is pulled off-centre
-        centre = _amodal_centre(depth, K, mask, min_depth, max_depth, rows, cols, pts)
+        centre = _amodal_centre(depth, K, mask, min_depth, max_depth, rows, cols, pts, nz)
         if centre is not None:
             p, z = centre, float(centre[2])
     return DepthEstimate((float(p[0]), float(p[1]), float(p[2])), float(z), True, "", int(len(d)), pts, occ)
@@ -252,10 +252,12 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
 OCCLUSION_STEP_M = 0.01
 
 
-def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float) -> float:
+def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
+                      nz: tuple[np.ndarray, np.ndarray] | None = None) -> float:
     """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
-    ``OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there."""
-    rows, cols = mask_nonzero(mask)
+    ``OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there.
+    ``nz``: ``mask_nonzero(mask)`` when the caller has it."""
+    rows, cols = mask_nonzero(mask) if nz is None else nz
     if rows.size == 0:
         return 0.0
     r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
@@ -309,12 +311,13 @@ AMODAL_MAX_OUTSIDE = 0.05
 AMODAL_OUTSIDE = 1.3
 
 
-def silhouette_points(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray:
+def silhouette_points(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
+                      nz: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Sub-pixel points (N, 2) in K's convention on the mask's outline where the object meets something
     not nearer (by ``OCCLUSION_STEP_M``) with valid depth: the object's own silhouette, not an occluder's
-    edge, the image border or a hole in the depth."""
+    edge, the image border or a hole in the depth. ``nz``: ``mask_nonzero(mask)`` when known."""
     h, w = mask.shape
-    rows, cols = mask_nonzero(mask)
+    rows, cols = mask_nonzero(mask) if nz is None else nz
     d0 = depth[rows, cols].astype(np.float64)
     out = []
     for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
@@ -329,7 +332,8 @@ def silhouette_points(depth: np.ndarray, mask: np.ndarray, min_depth: float, max
 
 
 def _amodal_centre(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
-                   rows: np.ndarray, cols: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
+                   rows: np.ndarray, cols: np.ndarray, pts: np.ndarray,
+                   nz: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
     """The centre (camera frame) of a convex, roughly ellipsoidal object partly hidden by something nearer,
     or None when its visible outline does not determine one.
 
@@ -342,7 +346,7 @@ def _amodal_centre(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_depth
     """
     import cv2
 
-    sil = silhouette_points(depth, mask, min_depth, max_depth)
+    sil = silhouette_points(depth, mask, min_depth, max_depth, nz)
     if len(sil) < AMODAL_MIN_POINTS:
         return None
     (u0, v0), (ew, eh), ang = cv2.fitEllipseDirect(sil.astype(np.float32))

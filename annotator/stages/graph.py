@@ -34,6 +34,10 @@ from annotator.workdir import Workdir, atomic_write_bytes, dumps_json, read_json
 GRAPH_FILE = "graph.parquet"
 CALIBRATION_FILE = "calibration.json"
 META_GRAPH = b"graphcot.graph"
+# The calibration check of the graph stage looks at about this many evenly spaced frames (a median
+# over them flags a wrong extrinsic as well as all frames would, at a third of the cost for 6 s at
+# 30 Hz); `annotate calibrate` looks at every frame.
+CALIBRATION_FRAMES = 60
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -564,7 +568,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
             "end_effectors": list(cfg.robot.end_effectors), "classes": list(cfg.graph.classes)}
     sch = graph_schema(meta)
     table = pa.table({f.name: pa.array(cols[f.name], type=f.type) for f in sch}, schema=sch)
-    calib = calibration_check(inp, cfg, detections=cols["detections"])
+    calib = calibration_check(inp, cfg, detections=cols["detections"], max_frames=CALIBRATION_FRAMES)
     if inp.camera_missing:
         stats["cameras_without_pose"] = sorted(inp.camera_missing)
     stats["calibration_px_median"] = {k: v["median_px"] for k, v in calib.per_effector.items()}
