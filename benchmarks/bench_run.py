@@ -64,12 +64,14 @@ def least_work(logs: list[Path], out: Path, zstd_level: int, topics: set[str] | 
                 "data": pa.array(payloads, pa.binary()),
             }
         )
-        pq.write_table(
+        pq.write_table(  # the shards' options for payloads: no dictionary, no statistics
             table,
             out / f"least_{i}.parquet",
             compression="zstd",
             compression_level=zstd_level,
             row_group_size=64,
+            use_dictionary=["topic"],
+            write_statistics=["log_time_ns"],
         )
     return time.perf_counter() - t0
 
@@ -148,7 +150,8 @@ def main() -> None:
                 for o in res.outcomes:
                     for s, v in o.stage_seconds.items():
                         stage_secs[s] = stage_secs.get(s, 0.0) + v
-                stage_secs["shard (build)"] = (
+                # the shards are written while the episodes run; this is what is left after the last one
+                stage_secs["shard (after the last episode)"] = (
                     res.seconds - sum(o.seconds for o in res.outcomes) if int(w) == 1 else 0
                 )
         mb = sum(p.stat().st_size for p in logs) / 1e6

@@ -536,6 +536,8 @@ def held_by(points_base: np.ndarray | None, grippers: GripperStates, f: int, rad
             continue
         rel = points_base - grippers.tcp[f, e]
         d = float(np.min(np.linalg.norm(rel, axis=1)))
+        if d > radius or d >= best_d:  # not within reach (or another gripper is nearer): the rest is moot
+            continue
         across = np.abs(rel @ grippers.axis[f, e])
         along = rel @ grippers.approach[f, e]
         between = float(np.partition(across, int(0.9 * (len(across) - 1)))[int(0.9 * (len(across) - 1))]) \
