@@ -91,7 +91,7 @@ def ingest(
     pipeline: PipelineOpt,
     work: WorkOpt,
 ) -> None:
-    """Read logs into per-stream Parquet tables, one episode per log."""
+    """Read logs into per-stream Parquet tables, one episode per log (or per [episodes] window)."""
     from annotator.config import load_pipeline
     from annotator.stages.ingest import ingest_logs
     from annotator.workdir import Workdir

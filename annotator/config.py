@@ -24,6 +24,7 @@ StateMode = Literal["interpolate", "previous", "nearest"]
 DetectorName = Literal["sim", "yolo-world", "precomputed"]
 DepthMode = Literal["center", "median", "centroid"]
 GeneratorName = Literal["template", "openai"]
+SplitMode = Literal["none", "topic", "gap"]
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,20 @@ class CotConfig:
 
 
 @dataclass(frozen=True)
+class EpisodesConfig:
+    # How a log becomes episodes: "none" (the log is one episode), "topic" (an episode starts at each
+    # message of `topic`), "gap" (an episode ends where the reference camera is silent over `gap_s`).
+    split: SplitMode = "none"
+    # split = "topic": the marker topic (any message type); each message's log time starts an episode.
+    topic: str = ""
+    # split = "gap": a silence (log time) of the [align] reference camera's rgb topic longer than this
+    # ends an episode.
+    gap_s: float = 2.0
+    # Pieces of a split log shorter than this (log time) are not episodes.
+    min_s: float = 1.0
+
+
+@dataclass(frozen=True)
 class ShardConfig:
     # Action chunk length H; 0 means `[cot] delta_t`.
     action_horizon: int = 0
@@ -227,6 +242,7 @@ class PipelineConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     cot: CotConfig = field(default_factory=CotConfig)
     shard: ShardConfig = field(default_factory=ShardConfig)
+    episodes: EpisodesConfig = field(default_factory=EpisodesConfig)
     # A free-form name of this setup.
     name: str = ""
     # Where the TOML was read from (not a key in the file).
@@ -411,6 +427,13 @@ def _check(cfg: PipelineConfig, source: Path) -> None:
         raise ConfigError(f"{source}: [robot] joints: the joint list is empty")
     if len(set(cfg.robot.joints)) != len(cfg.robot.joints):
         raise ConfigError(f"{source}: [robot] joints: a joint is listed twice")
+    ep = cfg.episodes
+    if ep.split == "topic" and not ep.topic.strip():
+        raise ConfigError(f'{source}: [episodes] topic: split = "topic" needs the marker topic')
+    if ep.gap_s <= 0:
+        raise ConfigError(f"{source}: [episodes] gap_s: must be positive, got {ep.gap_s}")
+    if ep.min_s < 0:
+        raise ConfigError(f"{source}: [episodes] min_s: must be at least 0, got {ep.min_s}")
     if cfg.cot.delta_t < 1:
         raise ConfigError(f"{source}: [cot] delta_t: must be at least 1, got {cfg.cot.delta_t}")
     if cfg.cot.feasibility_frames < 1:

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from annotator.config import PipelineConfig
+from annotator.episodes import EpisodePlan, episode_id, plan_episodes
 from annotator.errors import AnnotatorError, ConfigError
 from annotator.workdir import STAGES, Workdir, read_json
 
@@ -121,11 +122,9 @@ class RunResult:
         return "\n".join(lines)
 
 
-def episode_id(log: Path) -> str:
-    """The episode id of a log: its file (or bag folder) name without the suffix."""
-    from annotator.stages.ingest import episode_id as _episode_id
-
-    return _episode_id(Path(log))
+def _plan(unit: EpisodePlan | Path) -> EpisodePlan:
+    """The episode a worker is given: a plan, or a log taken whole (one episode named after it)."""
+    return unit if isinstance(unit, EpisodePlan) else EpisodePlan(Path(unit), episode_id(Path(unit)))
 
 
 def _write_log(work: Workdir, episode: str, stage: str, text: str) -> None:
@@ -178,15 +177,16 @@ def _captured() -> Iterator[io.StringIO]:
         yield buf
 
 
-def process_episode(log: Path, cfg: PipelineConfig, work_root: Path) -> EpisodeOutcome:
-    """Ingest, align, graph and cot for one log; the same function for every executor."""
+def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Path) -> EpisodeOutcome:
+    """Ingest, align, graph and cot for one episode (a plan, or a whole log); the same function for
+    every executor."""
     from annotator.stages.ingest import ingest_logs
     from annotator.stages.runner import EPISODE_STAGES, run_stage
 
     t0 = time.perf_counter()
     work = Workdir(Path(work_root))
-    log = Path(log)
-    episode = episode_id(log)
+    plan = _plan(unit)
+    log, episode = plan.log, plan.episode
     stages: dict[str, str] = {}
     secs: dict[str, float] = {}
     stage = "ingest"
@@ -194,7 +194,7 @@ def process_episode(log: Path, cfg: PipelineConfig, work_root: Path) -> EpisodeO
     buf = io.StringIO()
     try:
         with _captured() as buf:
-            results = list(ingest_logs([log], cfg, work))
+            results = list(ingest_logs([plan], cfg, work))
         secs["ingest"] = round(time.perf_counter() - t0, 3)
         # ingest reports `skipped` when the episode's marker was already current
         stages["ingest"] = "skipped" if results and all(st.get("skipped") for _, st in results) else "done"
@@ -297,11 +297,11 @@ class _Progress:
 
 # ----------------------------------------------------------------------------------- executors
 
-Runner = Callable[[Path, PipelineConfig, Path], EpisodeOutcome]
+Runner = Callable[[EpisodePlan, PipelineConfig, Path], EpisodeOutcome]
 
 
 def _run_local(
-    logs: list[Path],
+    units: list[EpisodePlan],
     cfg: PipelineConfig,
     opts: RunOptions,
     on_done: Callable[[EpisodeOutcome], None],
@@ -309,17 +309,17 @@ def _run_local(
     fn: Runner = process_episode,
 ) -> None:
     if opts.workers <= 1:
-        for log in logs:
-            on_done(fn(log, cfg, opts.work))
+        for unit in units:
+            on_done(fn(unit, cfg, opts.work))
         return
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=min(opts.workers, len(logs)), mp_context=ctx) as pool:
-        futures = {pool.submit(fn, log, cfg, opts.work): log for log in logs}
+    with cf.ProcessPoolExecutor(max_workers=min(opts.workers, len(units)), mp_context=ctx) as pool:
+        futures = {pool.submit(fn, unit, cfg, opts.work): unit for unit in units}
         pending = set(futures)
         while pending:
             done, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
             poll()
-            for fut in sorted(done, key=lambda f: str(futures[f])):
+            for fut in sorted(done, key=lambda f: _plan(futures[f]).episode):
                 try:
                     on_done(fut.result())
                 except cf.process.BrokenProcessPool as err:  # a worker was killed (OOM killer, signal)
@@ -328,9 +328,10 @@ def _run_local(
                     )
 
 
-def _infrastructure_failure(work_root: Path, log: Path, why: str) -> EpisodeOutcome:
+def _infrastructure_failure(work_root: Path, unit: EpisodePlan | Path, why: str) -> EpisodeOutcome:
     """The outcome of an episode whose worker died: recorded against the first stage not complete."""
-    work, episode = Workdir(work_root), episode_id(log)
+    plan = _plan(unit)
+    work, episode, log = Workdir(work_root), plan.episode, plan.log
     stage = next((s for s in STAGES if work.done_record(episode, s) is None), STAGES[-1])
     reason = " ".join(f"{log}: {why}; rerun to retry it".split())
     work.mark_failed(episode, stage, reason)
@@ -365,7 +366,7 @@ def ray_init(address: str | None, num_cpus: int | None = None) -> Any:
 
 
 def _run_ray(
-    logs: list[Path],
+    units: list[EpisodePlan],
     cfg: PipelineConfig,
     opts: RunOptions,
     on_done: Callable[[EpisodeOutcome], None],
@@ -381,16 +382,16 @@ def _run_ray(
         # (process_episode catches them all), so retry_exceptions stays off.
         remote = ray.remote(num_cpus=1, max_retries=opts.max_retries, retry_exceptions=False)(fn)
         cfg_ref = ray.put(cfg)
-        queue = list(logs)
-        in_flight: dict[Any, Path] = {}
+        queue = list(units)
+        in_flight: dict[Any, EpisodePlan] = {}
         while queue or in_flight:
             while queue and len(in_flight) < opts.workers:
-                log = queue.pop(0)
-                in_flight[remote.remote(log, cfg_ref, opts.work)] = log
+                unit = queue.pop(0)
+                in_flight[remote.remote(unit, cfg_ref, opts.work)] = unit
             done, _ = ray.wait(list(in_flight), num_returns=1, timeout=POLL_S)
             poll()
             for ref in done:
-                log = in_flight.pop(ref)
+                unit = in_flight.pop(ref)
                 try:
                     on_done(ray.get(ref))
                 except RayError as err:  # the worker (or its node) died more often than max_retries
@@ -398,7 +399,7 @@ def _run_ray(
                     on_done(
                         _infrastructure_failure(
                             opts.work,
-                            log,
+                            unit,
                             f"the Ray task failed {opts.max_retries + 1} times ({type(err).__name__}: {first})",
                         )
                     )
@@ -431,12 +432,17 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
     work = Workdir(opts.work)
     work.save_pipeline(cfg)
     logs = sorted({Path(p).resolve() for p in opts.logs})
-    ids = [episode_id(p) for p in logs]
-    dup = {i for i in ids if ids.count(i) > 1}
+    stems = [episode_id(p) for p in logs]
+    dup = {i for i in stems if stems.count(i) > 1}
     if dup:
         name = sorted(dup)[0]
-        both = [str(p) for p, i in zip(logs, ids, strict=True) if i == name]
+        both = [str(p) for p, i in zip(logs, stems, strict=True) if i == name]
         raise ConfigError(f"{both[0]} and {both[1]} map to the same episode id '{name}'; rename one of them")
+    units, unplanned = _plan_all(logs, cfg, work)
+    ids = [u.episode for u in units] + [o.episode for o in unplanned]
+    dup = {i for i in ids if ids.count(i) > 1}
+    if dup:
+        raise ConfigError(f"two logs give the episode id '{sorted(dup)[0]}'; rename one of them")
     outcomes: list[EpisodeOutcome] = []
     bar = _Progress(work, ids)
     shards = _ShardFeed(work, cfg, opts, sorted(ids))
@@ -447,16 +453,31 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
         shards.offer(outcome)
 
     try:
-        if opts.executor == "local":
-            _run_local(logs, cfg, opts, on_done, bar.poll)
-        else:
-            _run_ray(logs, cfg, opts, on_done, bar.poll)
+        for outcome in unplanned:
+            on_done(outcome)
+        if units and opts.executor == "local":
+            _run_local(units, cfg, opts, on_done, bar.poll)
+        elif units:
+            _run_ray(units, cfg, opts, on_done, bar.poll)
         outcomes.sort(key=lambda o: o.episode)
         summary = shards.finish()
     finally:
         shards.close()
         bar.close()
     return RunResult(tuple(outcomes), summary, time.perf_counter() - t0)
+
+
+def _plan_all(logs: list[Path], cfg: PipelineConfig, work: Workdir) -> tuple[list[EpisodePlan], list[EpisodeOutcome]]:
+    """Every log's episodes (``[episodes]``); a log that cannot be split is a failed episode of its own."""
+    units: list[EpisodePlan] = []
+    failed: list[EpisodeOutcome] = []
+    for log in logs:
+        try:
+            units += plan_episodes(log, cfg)
+        except AnnotatorError as err:
+            t0 = time.perf_counter()
+            failed.append(_failed(work, log, episode_id(log), "ingest", {}, str(err), f"error: {err}\n", t0, {}))
+    return units, failed
 
 
 class _ShardFeed:

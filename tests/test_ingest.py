@@ -13,9 +13,10 @@ import pytest
 
 from annotator import rosmsg
 from annotator.config import load_pipeline
+from annotator.episodes import episode_id
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.sim.writers import open_log_writer
-from annotator.stages.ingest import compressed_encoding, episode_id, ingest_logs, jpeg_size, png_size
+from annotator.stages.ingest import compressed_encoding, ingest_logs, jpeg_size, png_size
 from annotator.workdir import Workdir
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -43,6 +43,13 @@ class BagSource(LogSource):
         if not ros1:
             self._check_not_empty()
 
+    def end_time_ns(self) -> int | None:
+        try:  # rosbags: one past the latest message's time
+            end = int(self._reader.end_time)
+        except Exception:  # noqa: BLE001 - an empty or unindexed bag has no end time
+            return None
+        return end - 1 if end > 0 else None
+
     def close(self) -> None:
         try:
             self._reader.close()
@@ -98,12 +105,14 @@ class BagSource(LogSource):
     def topics(self) -> dict[str, TopicInfo]:
         return self._topics
 
-    def _raw(self, wanted: set[str] | None) -> Iterator[tuple[Any, int, bytes]]:
+    def _raw(
+        self, wanted: set[str] | None, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Iterator[tuple[Any, int, bytes]]:
         conns = [c for c in self._reader.connections if wanted is None or normalize_topic(c.topic) in wanted]
         if wanted is not None and not conns:
             return
         try:
-            yield from self._reader.messages(connections=conns)
+            yield from self._reader.messages(connections=conns, start=start_ns, stop=end_ns)
         except Exception as err:  # ReaderError, sqlite3, lz4/bz2 errors
             if isinstance(err, LogError):
                 raise
@@ -111,11 +120,13 @@ class BagSource(LogSource):
                 f"{self.path}: corrupt {self.format} while reading messages ({_reason(err)})"
             ) from err
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
+    def messages(
+        self, topics: Iterable[str] | None = None, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Iterator[Message]:
         from rosbags.serde import SerdeError
 
         wanted = self._resolve(topics)
-        for conn, timestamp, raw in self._raw(wanted):
+        for conn, timestamp, raw in self._raw(wanted, start_ns, end_ns):
             topic = normalize_topic(conn.topic)
             try:
                 msg, trimmed = decode(self._store, raw, conn.msgtype, ros1=self._ros1)

@@ -62,9 +62,16 @@ class LogSource:
         """MCAP metadata records (name -> string map); bags have none."""
         return {}
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
-        """Decoded messages of ``topics`` (all when None) in log-time order."""
+    def messages(
+        self, topics: Iterable[str] | None = None, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Iterator[Message]:
+        """Decoded messages of ``topics`` (all when None) in log-time order; with ``start_ns`` /
+        ``end_ns``, only those with ``start_ns <= log time < end_ns``."""
         raise NotImplementedError
+
+    def end_time_ns(self) -> int | None:
+        """The log time of the log's last message, when its index says; else None."""
+        return None
 
     def close(self) -> None:
         """Release the file."""

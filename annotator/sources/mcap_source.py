@@ -89,6 +89,10 @@ class McapSource(LogSource):
         self._topics = infos
         return infos
 
+    def end_time_ns(self) -> int | None:
+        stats = self._summary.statistics if self._summary is not None else None
+        return int(stats.message_end_time) if stats is not None and stats.message_count else None
+
     def metadata(self) -> dict[str, dict[str, str]]:
         from mcap.exceptions import McapError
 
@@ -98,11 +102,15 @@ class McapSource(LogSource):
             raise LogError(f"{self.path}: unreadable MCAP metadata ({err}); check the file") from err
 
     # ----------------------------------------------------------------------------- messages
-    def _iter_raw(self, topics: list[str] | None) -> Iterator[tuple[Any, Any, Any]]:
+    def _iter_raw(
+        self, topics: list[str] | None, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Iterator[tuple[Any, Any, Any]]:
         from mcap.exceptions import McapError
 
         try:
-            yield from self._reader.iter_messages(topics=topics, log_time_order=True)
+            yield from self._reader.iter_messages(
+                topics=topics, starting_at=start_ns, ending_before=end_ns, log_time_order=True
+            )
         except (McapError, EOFError, ValueError, KeyError) as err:
             raise LogError(
                 f"{self.path}: corrupt MCAP while reading messages ({type(err).__name__}: {err}); recover it with 'mcap recover'"
@@ -188,7 +196,9 @@ class McapSource(LogSource):
                 f"{self.path}: topic {topic}: a {schema.name} message does not decode ({err}); the log is corrupt"
             ) from err
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
+    def messages(
+        self, topics: Iterable[str] | None = None, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Iterator[Message]:
         wanted = self._resolve(topics)
         names: list[str] | None = None
         if wanted is not None:
@@ -200,7 +210,7 @@ class McapSource(LogSource):
             if not names:
                 return
         topic_of: dict[int, str] = {}  # channel id -> normalised topic
-        for schema, channel, message in self._iter_raw(names):
+        for schema, channel, message in self._iter_raw(names, start_ns, end_ns):
             topic = topic_of.get(channel.id)
             if topic is None:
                 topic = topic_of[channel.id] = normalize_topic(channel.topic)

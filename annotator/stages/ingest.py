@@ -1,7 +1,9 @@
-"""The ingest stage: one log -> one episode's per-stream Parquet tables, camera_info, tf_static, metadata.
+"""The ingest stage: one episode of a log -> per-stream Parquet tables, camera_info, tf_static, metadata.
 
-``ingest_logs(logs, cfg, work)`` reads every configured topic in one pass over each log and writes
-``W/episodes/<ep>/ingest/`` (docs/ARCHITECTURE.md, "The work folder"):
+``ingest_logs(logs, cfg, work)`` takes each log as its episodes (``annotator.episodes``: the whole log,
+or the ``[episodes]`` windows of a split one), reads every configured topic in one pass over the
+episode's part of the log and writes ``W/episodes/<ep>/ingest/`` (docs/ARCHITECTURE.md, "The work
+folder"):
 
 - ``streams/<stream>.parquet``: ``<camera>.rgb|depth|segmentation`` (schema ``ingest_image``, payloads
   exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes),
@@ -12,8 +14,8 @@
 - ``tf_static.json``: every transform of the tf_static topic (tf2_msgs/TFMessage or tf/tfMessage).
 - ``metadata.json``: the episode, the log, its topics, and the simulator's episode metadata.
 
-An episode whose completion marker matches the config (sections robot, cameras, streams) and the log
-(size + hash of its first and last MiB) is skipped.
+An episode whose completion marker matches the config (sections robot, cameras, streams, episodes) and
+the log (size + hash of its first and last MiB, and the episode's window) is skipped.
 """
 
 from __future__ import annotations
@@ -29,11 +31,12 @@ from typing import Any
 import numpy as np
 
 from annotator.config import PipelineConfig
+from annotator.episodes import EpisodePlan, plan_episodes
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.workdir import Workdir, atomic_write_json
 
 STAGE = "ingest"
-CONFIG_SECTIONS = ("robot", "cameras", "streams")
+CONFIG_SECTIONS = ("robot", "cameras", "streams", "episodes")
 IMAGE_BATCH = 64
 ROW_BATCH = 4096
 
@@ -49,11 +52,6 @@ STRING_TYPES = ("std_msgs/msg/String",)
 ENCODED_PAYLOADS = ("jpeg", "png", "compresseddepth")
 
 SCHEMA_OF_KIND = {"image": "ingest_image", "joints": "ingest_joints", "poses": "ingest_poses"}
-
-
-def episode_id(log: Path) -> str:
-    """The episode id of a log: its file (or bag folder) name without the suffix."""
-    return Path(Path(log).resolve().name).stem
 
 
 def log_hash(log: Path) -> str:
@@ -472,39 +470,53 @@ class _Episode:
 
 
 def ingest_logs(
-    logs: Sequence[Path], cfg: PipelineConfig, work: Workdir
+    logs: Sequence[Path | EpisodePlan], cfg: PipelineConfig, work: Workdir
 ) -> Iterator[tuple[str, dict[str, Any]]]:
-    """Ingest each log as one episode (id = file or folder stem); yield ``(episode, stats)``.
+    """Ingest each log as its episodes (``[episodes]``: one, id = file or folder stem, unless split), or
+    each given ``EpisodePlan``; yield ``(episode, stats)``.
 
     Stats carry ``skipped: True`` when the episode's marker was current and nothing was read.
     """
     work.save_pipeline(cfg)
     seen: dict[str, Path] = {}
-    for log in logs:
-        log = Path(log)
-        ep = episode_id(log)
-        if ep in seen:
-            raise LogError(
-                f"{log}: episode id '{ep}' is also the id of {seen[ep]}; give the logs different names"
-            )
-        seen[ep] = log
-        if not log.exists():
-            raise LogError(
-                f"{log}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
-            )
-        config_hash = cfg.section_hash(*CONFIG_SECTIONS)
-        input_hash = log_hash(log)
-        if work.is_current(ep, STAGE, config_hash, input_hash):
-            rec = work.done_record(ep, STAGE) or {}
-            yield ep, {**rec.get("stats", {}), "skipped": True}
-            continue
-        stats = ingest_one(log, ep, cfg, work)
-        work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
-        yield ep, {**stats, "skipped": False}
+    for item in logs:
+        if isinstance(item, EpisodePlan):
+            plans = [item]
+        else:
+            if not Path(item).exists():
+                raise LogError(
+                    f"{item}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
+                )
+            plans = plan_episodes(Path(item), cfg)
+        for plan in plans:
+            log, ep = Path(plan.log), plan.episode
+            if ep in seen:
+                raise LogError(
+                    f"{log}: episode id '{ep}' is also the id of an episode of {seen[ep]}; give the logs "
+                    "different names"
+                )
+            seen[ep] = log
+            if not log.exists():
+                raise LogError(
+                    f"{log}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
+                )
+            config_hash = cfg.section_hash(*CONFIG_SECTIONS)
+            input_hash = log_hash(log) + (f":{plan.start_ns}-{plan.end_ns}" if plan.split else "")
+            if work.is_current(ep, STAGE, config_hash, input_hash):
+                rec = work.done_record(ep, STAGE) or {}
+                yield ep, {**rec.get("stats", {}), "skipped": True}
+                continue
+            stats = ingest_one(log, ep, cfg, work, plan)
+            work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
+            yield ep, {**stats, "skipped": False}
 
 
-def ingest_one(log: Path, episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
-    """Read one log into ``W/episodes/<episode>/ingest`` (atomically); return the stats."""
+def ingest_one(
+    log: Path, episode: str, cfg: PipelineConfig, work: Workdir, plan: EpisodePlan | None = None
+) -> dict[str, Any]:
+    """Read one log (an episode ``plan``'s window of it) into ``W/episodes/<episode>/ingest``
+    (atomically); return the stats."""
+    window = (plan.start_ns, plan.end_ns) if plan is not None and plan.split else None
     from annotator.sources import normalize_topic, open_log
 
     with open_log(log) as src:
@@ -550,9 +562,17 @@ def ingest_one(log: Path, episode: str, cfg: PipelineConfig, work: Workdir) -> d
             wanted = set(by_topic) | set(info_topics) | ({tf_topic} - {""}) | ({md_topic} - {""})
             first_time: int | None = None
             last_time = 0
-            for m in src.messages(sorted(wanted)):
-                first_time = m.log_time_ns if first_time is None else first_time
-                last_time = m.log_time_ns
+            # A split log's episode: its window of the streams; tf_static and the metadata of the whole log
+            # (latched once, usually at its start). One pass otherwise.
+            latched = ({tf_topic, md_topic} - {""}) if window else set()
+            passes = [(sorted(latched), None, None), (sorted(wanted - latched), *window)] if window else [
+                (sorted(wanted), None, None)
+            ]
+            messages = (m for topics_, a, b in passes if topics_ for m in src.messages(topics_, a, b))
+            for m in messages:
+                if m.topic not in latched:
+                    first_time = m.log_time_ns if first_time is None else first_time
+                    last_time = m.log_time_ns
                 for w in by_topic.get(m.topic, ()):
                     w.add(log, m.log_time_ns, m.msg)
                     if (
@@ -571,6 +591,11 @@ def ingest_one(log: Path, episode: str, cfg: PipelineConfig, work: Workdir) -> d
                     sim = _parse_metadata_json(str(m.msg.data), f"{log}: topic {md_topic}")
             for w in writers:
                 w.close()
+                if w.rows == 0 and window:
+                    raise TopicError(
+                        f"{log}: topic {w.plan.topic} ({w.plan.key}) has no messages in the window of episode "
+                        f"'{episode}' (log time [{window[0]}, {window[1]}) ns); check [episodes] in {cfg.source}"
+                    )
                 if w.rows == 0:
                     raise TopicError(
                         f"{log}: topic {w.plan.topic} ({w.plan.key}) yielded no messages although the index lists "
@@ -617,6 +642,7 @@ def ingest_one(log: Path, episode: str, cfg: PipelineConfig, work: Workdir) -> d
                     "sim": sim,
                     "log_metadata": records,
                     "trimmed_messages": dict(sorted(src.trimmed.items())),
+                    "window_ns": list(window) if window else None,
                 },
             )
         duration = (last_time - first_time) / 1e9 if first_time is not None else 0.0
