@@ -21,7 +21,9 @@ from conftest import ROOT
 from annotator.config import load_pipeline
 from annotator.errors import ConfigError, MissingExtraError
 from annotator.executors import RunOptions, RunResult, run_pipeline, status_report
+from annotator.stages.shard import build_shards
 from annotator.validate import validate_shards
+from annotator.workdir import Workdir
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +60,9 @@ def test_local_run_then_rerun_skips_everything(
     # what the stages printed went to their logs, one per episode and stage
     assert "frames" in (work / "logs" / f"{logs[1].stem}.align.log").read_text()
     before = tree_bytes(tmp_path / "S")
+    # written while the episodes ran, the shards are those `annotate shard` builds afterwards
+    build_shards(Workdir(work), load_pipeline(PIPELINE), [p.stem for p in logs], tmp_path / "S_batch")
+    assert tree_bytes(tmp_path / "S_batch") == before
 
     again = run(logs, work, tmp_path / "S", workers=1)
     assert all(counts(again, s) == (0, 2, 0) for s in ("ingest", "align", "graph", "cot"))
@@ -167,9 +172,11 @@ def test_failed_episode_does_not_stop_the_others(
     failed = [line for line in res.stdout.splitlines() if "FAILED" in line]
     assert len(failed) == 2 and str(empty) in failed[0] and str(text) in failed[1], res.stdout
     assert "empty file" in failed[0] and "not a log" in failed[1]
-    # shards from the two complete episodes
+    # shards from the two complete episodes (the first episode in id order, 'empty', failed)
     info = json.loads((tmp_path / "S/meta/info.json").read_text())
     assert info["totals"]["episodes"] == 2
+    build_shards(Workdir(work), load_pipeline(PIPELINE), [p.stem for p in logs], tmp_path / "S_batch")
+    assert tree_bytes(tmp_path / "S_batch") == tree_bytes(tmp_path / "S")
 
     st = subprocess.run(
         [sys.executable, "-m", "annotator.cli", "status", "--work", str(work)],
