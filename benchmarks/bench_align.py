@@ -42,18 +42,16 @@ def main() -> None:
     ap.add_argument("--task", default="food_preparation")
     args = ap.parse_args()
 
-    from annotator.config import load_pipeline
-    from annotator.sim.generate import SimOptions, simulate
+    from _common import load, simulate
+
     from annotator.stages import align
     from annotator.stages.ingest import ingest_logs
     from annotator.workdir import Workdir
 
-    cfg = load_pipeline(ROOT / "pipelines" / f"sim_{args.task}.toml")
+    cfg = load(args.task)
     tmp = Path(tempfile.mkdtemp(prefix="bench_align_"))
     try:
-        opts = SimOptions.parse(task=args.task, variant=1, episodes=1, seconds=args.seconds,
-                                resolution=args.resolution, fmt="mcap", seed=0, out=tmp / "logs")
-        (log,) = simulate(opts)
+        (log,) = simulate(tmp / "logs", task=args.task, seconds=args.seconds, resolution=args.resolution)
         size_mb = log.stat().st_size / 1e6
         t_bare, t_ingest, t_align = [], [], []
         n_msgs = frames = 0

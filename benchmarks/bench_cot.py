@@ -103,24 +103,17 @@ def main() -> None:
                 report(ep, bench_episode(work, cfg, ep, args.repeat), None)
         return
 
-    from annotator.sim.generate import SimOptions, simulate
-    from annotator.stages import align, graph
-    from annotator.stages.ingest import ingest_logs
-    from annotator.stages.runner import stage_hashes
+    from _common import simulate, stage
 
     cfg = load_pipeline(ROOT / "pipelines" / f"sim_{args.task}.toml")
     tmp = Path(tempfile.mkdtemp(prefix="bench_cot_"))
     try:
-        opts = SimOptions.parse(task=args.task, variant=1, episodes=1, seconds=args.seconds,
-                                resolution=args.resolution, fmt="mcap", seed=0, out=tmp / "logs")
-        (log,) = simulate(opts)
+        (log,) = simulate(tmp / "logs", task=args.task, seconds=args.seconds, resolution=args.resolution)
         work = Workdir(tmp / "work")
-        ((ep, _),) = list(ingest_logs([log], cfg, work))
-        for stage, mod in (("align", align), ("graph", graph)):
-            t0 = time.perf_counter()
-            stats = mod.run(ep, cfg, work)
-            elapsed = time.perf_counter() - t0
-            work.mark_done(ep, stage, *stage_hashes(stage, ep, cfg, work), stats)
+        ep = stage(log, cfg, work.root, upto="align")
+        t0 = time.perf_counter()
+        stage(log, cfg, work.root, upto="graph")  # align is current: this times the graph stage
+        elapsed = time.perf_counter() - t0
         print(f"episode: {args.seconds:g} s of {args.task} simulated at {args.resolution} (best of {args.repeat})")
         report(ep, bench_episode(work, cfg, ep, args.repeat), elapsed)
     finally:

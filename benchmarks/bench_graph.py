@@ -62,22 +62,16 @@ def bench_fk(n_batch: int, n_ref: int) -> None:
 
 
 def simulate(res: str, seconds: float, out: Path) -> Path:
-    from annotator.config import load_pipeline
-    from annotator.sim.generate import SimOptions, simulate
-    from annotator.stages.ingest import ingest_logs
-    from annotator.stages.runner import run_stage
+    """A work folder with one simulated episode aligned (reused when --keep already holds one)."""
+    from _common import load, stage
+    from _common import simulate as sim
+
     from annotator.workdir import Workdir
 
     if (out / "work" / "episodes").is_dir() and Workdir(out / "work").episodes():  # --keep: reuse
         return out / "work"
-    opts = SimOptions.parse(task="food_preparation", variant=1, episodes=1, seconds=seconds, resolution=res,
-                            fmt="mcap", seed=0, out=out / "logs")
-    (log,) = simulate(opts)
-    cfg = load_pipeline(PIPELINE)
-    work = Workdir(out / "work")
-    list(ingest_logs([log], cfg, work))
-    (episode,) = work.episodes()
-    run_stage("align", episode, cfg, work)
+    (log,) = sim(out / "logs", seconds=seconds, resolution=res)
+    stage(log, load(), out / "work", upto="align")
     return out / "work"
 
 

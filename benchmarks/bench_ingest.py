@@ -176,20 +176,10 @@ def main() -> None:
         tmp = Path(tmpdir)
         results: dict[str, object] = {}
         if not args.skip_sim:
-            from annotator.sim.generate import SimOptions, simulate
+            from _common import simulate
 
             t = time.perf_counter()
-            opts = SimOptions.parse(
-                task="food_preparation",
-                variant=1,
-                episodes=1,
-                seconds=args.seconds,
-                resolution=args.resolution,
-                fmt="mcap",
-                seed=0,
-                out=tmp / "sim",
-            )
-            (log,) = simulate(opts)
+            (log,) = simulate(tmp / "sim", seconds=args.seconds, resolution=args.resolution)
             print(
                 f"simulated {log.name}: {log.stat().st_size / 1e6:.1f} MB in {time.perf_counter() - t:.1f} s"
             )

@@ -105,8 +105,9 @@ def main() -> None:
     ap.add_argument("--logs", type=Path, default=None, help="a folder for the simulated logs (kept, reused)")
     args = ap.parse_args()
 
+    from _common import simulate
+
     from annotator.config import load_pipeline
-    from annotator.sim.generate import SimOptions, simulate
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
     try:
@@ -115,18 +116,7 @@ def main() -> None:
         logs = sorted((logs_dir / key).glob("*.mcap"))
         if len(logs) != args.episodes:
             t0 = time.perf_counter()
-            logs = simulate(
-                SimOptions.parse(
-                    task="food_preparation",
-                    variant=1,
-                    episodes=args.episodes,
-                    seconds=args.seconds,
-                    resolution=args.resolution,
-                    fmt="mcap",
-                    seed=0,
-                    out=logs_dir / key,
-                )
-            )
+            logs = simulate(logs_dir / key, seconds=args.seconds, resolution=args.resolution, episodes=args.episodes)
             print(f"simulated {args.episodes} episodes in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         sim_seconds = args.episodes * args.seconds
         cfg = load_pipeline(PIPELINE)

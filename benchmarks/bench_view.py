@@ -42,14 +42,13 @@ def main() -> None:
     ap.add_argument("--task", default="food_preparation")
     args = ap.parse_args()
 
-    from annotator.config import load_pipeline
-    from annotator.stages.ingest import ingest_logs
-    from annotator.stages.runner import EPISODE_STAGES, run_stage
+    from _common import load, simulate, stage
+
     from annotator.view import ViewOptions, load_episode, open_recording
     from annotator.view.record import record_episode
     from annotator.workdir import Workdir
 
-    cfg = load_pipeline(ROOT / "pipelines" / f"sim_{args.task}.toml")
+    cfg = load(args.task)
     tmp = Path(tempfile.mkdtemp(prefix="bench_view_"))
     try:
         log = args.log
@@ -58,23 +57,9 @@ def main() -> None:
             if samples:
                 log = samples[0]
             else:
-                from annotator.sim.generate import SimOptions, simulate
-
-                opts = SimOptions.parse(
-                    task=args.task,
-                    variant=1,
-                    episodes=1,
-                    seconds=args.seconds,
-                    resolution=args.resolution,
-                    fmt="mcap",
-                    seed=0,
-                    out=tmp / "logs",
-                )
-                (log,) = simulate(opts)
+                (log,) = simulate(tmp / "logs", task=args.task, seconds=args.seconds, resolution=args.resolution)
         work = Workdir(tmp / "work")
-        ((episode, _),) = list(ingest_logs([log], cfg, work))
-        for stage in EPISODE_STAGES:
-            run_stage(stage, episode, cfg, work)
+        episode = stage(log, cfg, work.root)
         ep_dir = work.episode_dir(episode)
         out = tmp / "episode.rrd"
         vopts = ViewOptions(work=work.root, episode=episode, save=out)
