@@ -3,6 +3,7 @@ episode staged up to a stage. Imported as ``_common`` (a script's folder is on `
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import os
@@ -12,6 +13,14 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def episode_args(ap: argparse.ArgumentParser, seconds: float = 8.0, resolution: str = "320x240") -> None:
+    """The options of a benchmark over one simulated episode: --seconds, --resolution, --repeat, --task."""
+    ap.add_argument("--seconds", type=float, default=seconds)
+    ap.add_argument("--resolution", default=resolution)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--task", default="food_preparation")
 
 
 def pipeline_path(task: str = "food_preparation") -> Path:

@@ -84,11 +84,10 @@ def report(name: str, r: dict[str, float], graph_s: float | None) -> None:
 
 
 def main() -> None:
+    from _common import episode_args
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=8.0)
-    ap.add_argument("--resolution", default="320x240")
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--task", default="food_preparation")
+    episode_args(ap)
     ap.add_argument("--work", type=Path, default=None, help="an existing work folder (graph done) instead")
     args = ap.parse_args()
 

@@ -34,12 +34,11 @@ def bare_read(episode_dir: Path) -> int:
 
 
 def main() -> None:
+    from _common import episode_args
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", type=Path, default=None, help="an MCAP to view (default: the sample episode)")
-    ap.add_argument("--seconds", type=float, default=8.0)
-    ap.add_argument("--resolution", default="320x240")
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--task", default="food_preparation")
+    episode_args(ap)
     args = ap.parse_args()
 
     from _common import load, simulate, stage
