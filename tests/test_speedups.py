@@ -7,6 +7,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from annotator.perception import backprojection as bp
 from annotator.perception.backprojection import mask_nonzero
 from annotator.perception.detectors import DetectorInput, SimDetector
 from annotator.stages.graph import _voxel_means
@@ -87,3 +88,93 @@ def test_depth_passthrough_only_when_bytes_are_already_mm() -> None:
     assert not _depth_is_mm_already(t, scaled)
     other_shape = CameraPlan("head", "head.rgb", "head.depth", "jpeg", w, h, DEPTH_RAW, (w, h), 0.001)
     assert not _depth_is_mm_already(t, other_shape)  # the loop raises its SchemaError
+
+
+def test_median_equals_numpy_median() -> None:
+    from annotator.perception.backprojection import _median
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 17, 1000, 1001):
+        for _ in range(5):
+            x = rng.normal(1.0, 0.01, n)
+            x[rng.random(n) < 0.3] = 0.995  # ties
+            assert _median(x) == float(np.median(x))
+
+
+# The per-pixel-list versions the window code replaced, kept as references.
+def _occluded_fraction_reference(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
+                      nz: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+    """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
+    ``bp.OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there.
+    ``nz``: ``mask_nonzero(mask)`` when the caller has it."""
+    rows, cols = mask_nonzero(mask)
+    if rows.size == 0:
+        return 0.0
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    H, W = mask.shape
+    # The mask's bounding box plus a one-pixel ring (NaN beyond the image).
+    pad_m = np.zeros((r1 - r0 + 2, c1 - c0 + 2), dtype=bool)
+    pad_m[1:-1, 1:-1] = mask[r0:r1, c0:c1]
+    pad_d = np.full(pad_m.shape, np.nan)
+    rr0, rr1, cc0, cc1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
+    pad_d[rr0 - r0 + 1: rr1 - r0 + 1, cc0 - c0 + 1: cc1 - c0 + 1] = depth[rr0:rr1, cc0:cc1]
+    mask = mask[r0:r1, c0:c1]
+    depth = depth[r0:r1, c0:c1]
+    h, w = mask.shape
+    edge = np.zeros_like(mask)
+    occ = np.zeros_like(mask)
+    with np.errstate(invalid="ignore"):
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            nm = pad_m[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w]
+            nd = pad_d[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w]
+            out = mask & ~nm
+            edge |= out
+            nearer = nd < depth - bp.OCCLUSION_STEP_M
+            occ |= out & nearer & bp.valid_depth(nd, min_depth, max_depth)
+    n = int(edge.sum())
+    return float(occ.sum()) / n if n else 0.0
+
+
+def _silhouette_points_reference(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
+                      nz: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Sub-pixel points (N, 2) in K's convention on the mask's outline where the object meets something
+    not nearer (by ``bp.OCCLUSION_STEP_M``) with valid depth: the object's own silhouette, not an occluder's
+    edge, the image border or a hole in the depth. ``nz``: ``mask_nonzero(mask)`` when known."""
+    h, w = mask.shape
+    rows, cols = mask_nonzero(mask)
+    d0 = depth[rows, cols].astype(np.float64)
+    out = []
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        r2, c2 = rows + dy, cols + dx
+        inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+        r2, c2 = np.clip(r2, 0, h - 1), np.clip(c2, 0, w - 1)
+        nd = depth[r2, c2].astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            edge = inside & ~mask[r2, c2] & bp.valid_depth(nd, min_depth, max_depth) & ~(nd < d0 - bp.OCCLUSION_STEP_M)
+        out.append(np.stack([cols[edge] + 0.5 * dx, rows[edge] + 0.5 * dy], axis=1))
+    return np.concatenate(out).astype(np.float64)
+
+
+def test_window_occlusion_and_silhouette_equal_the_pixel_list_code() -> None:
+    """Bit for bit, for masks inside the image, on its border, with holes, NaN and occluders."""
+    rng = np.random.default_rng(3)
+    hidden = 0
+    for trial in range(200):
+        h, w = 40, 56
+        depth = rng.uniform(0.5, 1.5, (h, w)).astype(np.float32)
+        depth[rng.random((h, w)) < 0.05] = 0.0
+        if trial % 3 == 0:
+            depth[rng.random((h, w)) < 0.05] = np.nan
+        mask = np.zeros((h, w), dtype=bool)
+        r0, c0 = int(rng.integers(-5, h - 3)), int(rng.integers(-5, w - 3))
+        r1, c1 = r0 + int(rng.integers(2, 20)), c0 + int(rng.integers(2, 20))
+        mask[max(r0, 0) : max(r1, 0), max(c0, 0) : max(c1, 0)] = True
+        mask &= rng.random((h, w)) < 0.9
+        depth[mask] = np.float32(1.0) + rng.normal(0, 0.004, int(mask.sum())).astype(np.float32)
+        got = bp.occluded_fraction(depth, mask, 0.1, 4.0)
+        assert got == _occluded_fraction_reference(depth, mask, 0.1, 4.0)
+        sil = bp.silhouette_points(depth, mask, 0.1, 4.0)
+        want = _silhouette_points_reference(depth, mask, 0.1, 4.0)
+        assert sil.shape == want.shape and sil.tobytes() == want.tobytes()
+        hidden += got > 0
+    assert hidden > 50

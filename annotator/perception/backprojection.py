@@ -32,7 +32,7 @@ returned with ``valid=False``, NaN coordinates and a reason.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -206,6 +206,16 @@ def estimate_point(
     raise GeometryError(f"[graph] depth: unknown mode '{mode}'; use one of {', '.join(DEPTH_MODES)}")
 
 
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D float array without NaN (the same value), with one partition call."""
+    n = x.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, [k - 1, k])
+    return float((part[k - 1] + part[k]) / 2.0)
+
+
 def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.ndarray | None,
               min_depth: float, max_depth: float) -> DepthEstimate:
     h, w = depth.shape
@@ -220,8 +230,8 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
     if not ok.any():
         return _invalid(_reason_for(d, min_depth, max_depth, what) if d.size else f"empty mask {what}", 0)
     rows, cols, d = rows[ok], cols[ok], d[ok]
-    med = float(np.median(d))
-    mad = float(np.median(np.abs(d - med)))
+    med = _median(d)
+    mad = _median(np.abs(d - med))
     keep = np.abs(d - med) <= max(K_MAD * 1.4826 * mad, MIN_BAND_M)
     rows, cols, d = rows[keep], cols[keep], d[keep]
     pts = backproject(cols.astype(np.float64), rows.astype(np.float64), d, K)
@@ -234,15 +244,21 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
     z_c = float(c_vis[2])
     correction = max(0.0, 3.0 * (z_c - z_s))  # from the mean's depth to the centre: 2 (z_c − z_s)
     ray = c_vis / z_c
-    # A guard against depth noise: the object cannot be deeper than it is wide.
-    lateral = pts - np.outer(pts @ ray / (ray @ ray), ray)
-    half_extent = float(np.max(np.linalg.norm(lateral - lateral.mean(axis=0), axis=1))) if len(pts) > 1 else 0.0
+    # A guard against depth noise: the object cannot be deeper than it is wide. The half extent across
+    # the ray: the largest distance of a point from the points' mean, without its part along the ray.
+    half_extent = 0.0
+    if len(pts) > 1:
+        q = pts - pts.mean(axis=0)
+        along = q @ (ray / math.sqrt(float(ray @ ray)))
+        half_extent = math.sqrt(max(float(np.max(np.einsum("ij,ij->i", q, q) - along * along)), 0.0))
     correction = min(correction, 3.0 * half_extent) if len(pts) > 1 else 0.0
     z = z_s + correction if correction > 0.0 else z_c
     p = ray * z
-    occ = occluded_fraction(depth, mask, min_depth, max_depth, nz)
+    win = _window(depth, mask, nz)
+    occ = occluded_fraction(depth, mask, min_depth, max_depth, nz, win)
     if occ > AMODAL_MIN_OCCLUDED and len(pts) > 1:  # partly hidden: the visible mean is pulled off-centre
-        centre = _amodal_centre(depth, K, mask, min_depth, max_depth, rows, cols, pts, nz)
+        sil = silhouette_points(depth, mask, min_depth, max_depth, nz, win)
+        centre = _amodal_centre(K, sil, rows, cols, pts)
         if centre is not None:
             p, z = centre, float(centre[2])
     return DepthEstimate((float(p[0]), float(p[1]), float(p[2])), float(z), True, "", int(len(d)), pts, occ)
@@ -252,34 +268,58 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
 OCCLUSION_STEP_M = 0.01
 
 
-def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
-                      nz: tuple[np.ndarray, np.ndarray] | None = None) -> float:
-    """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
-    ``OCCLUSION_STEP_M``) or has no valid depth: the object continues behind something there.
-    ``nz``: ``mask_nonzero(mask)`` when the caller has it."""
-    rows, cols = mask_nonzero(mask) if nz is None else nz
+@dataclass(frozen=True)
+class _Window:
+    """A mask's bounding box plus a one-pixel ring: the mask and the depth there (NaN beyond the image)."""
+
+    r0: int
+    c0: int
+    mask: np.ndarray  # (h, w) the mask in the box
+    depth: np.ndarray  # (h, w) the depth in the box, the image's dtype
+    pad_mask: np.ndarray  # (h + 2, w + 2), False on the ring
+    pad_depth: np.ndarray  # (h + 2, w + 2) float64, NaN beyond the image
+
+
+def _window(depth: np.ndarray, mask: np.ndarray, nz: tuple[np.ndarray, np.ndarray]) -> _Window | None:
+    rows, cols = nz
     if rows.size == 0:
-        return 0.0
-    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        return None
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols.min()), int(cols.max()) + 1  # rows are sorted
     H, W = mask.shape
-    # The mask's bounding box plus a one-pixel ring (NaN beyond the image).
     pad_m = np.zeros((r1 - r0 + 2, c1 - c0 + 2), dtype=bool)
     pad_m[1:-1, 1:-1] = mask[r0:r1, c0:c1]
     pad_d = np.full(pad_m.shape, np.nan)
     rr0, rr1, cc0, cc1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
     pad_d[rr0 - r0 + 1: rr1 - r0 + 1, cc0 - c0 + 1: cc1 - c0 + 1] = depth[rr0:rr1, cc0:cc1]
-    mask = mask[r0:r1, c0:c1]
-    depth = depth[r0:r1, c0:c1]
-    h, w = mask.shape
-    edge = np.zeros_like(mask)
-    occ = np.zeros_like(mask)
+    return _Window(r0, c0, mask[r0:r1, c0:c1], depth[r0:r1, c0:c1], pad_m, pad_d)
+
+
+_DIRECTIONS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+
+
+def _neighbours(win: _Window) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Per 4-neighbour direction (dy, dx): the neighbour's mask and depth at every pixel of the box."""
+    h, w = win.mask.shape
+    for dy, dx in _DIRECTIONS:
+        yield (dy, dx, win.pad_mask[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w],
+               win.pad_depth[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w])
+
+
+def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
+                      nz: tuple[np.ndarray, np.ndarray] | None = None, win: _Window | None = None) -> float:
+    """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
+    ``OCCLUSION_STEP_M``) with valid depth: the object continues behind something there.
+    ``nz``: ``mask_nonzero(mask)``, ``win``: its ``_window``, when the caller has them."""
+    win = win or _window(depth, mask, mask_nonzero(mask) if nz is None else nz)
+    if win is None:
+        return 0.0
+    edge = np.zeros_like(win.mask)
+    occ = np.zeros_like(win.mask)
     with np.errstate(invalid="ignore"):
-        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-            nm = pad_m[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w]
-            nd = pad_d[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w]
-            out = mask & ~nm
+        for _dy, _dx, nm, nd in _neighbours(win):
+            out = win.mask & ~nm
             edge |= out
-            nearer = nd < depth - OCCLUSION_STEP_M
+            nearer = nd < win.depth - OCCLUSION_STEP_M
             occ |= out & nearer & valid_depth(nd, min_depth, max_depth)
     n = int(edge.sum())
     return float(occ.sum()) / n if n else 0.0
@@ -312,28 +352,25 @@ AMODAL_OUTSIDE = 1.3
 
 
 def silhouette_points(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
-                      nz: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                      nz: tuple[np.ndarray, np.ndarray] | None = None, win: _Window | None = None) -> np.ndarray:
     """Sub-pixel points (N, 2) in K's convention on the mask's outline where the object meets something
     not nearer (by ``OCCLUSION_STEP_M``) with valid depth: the object's own silhouette, not an occluder's
-    edge, the image border or a hole in the depth. ``nz``: ``mask_nonzero(mask)`` when known."""
-    h, w = mask.shape
-    rows, cols = mask_nonzero(mask) if nz is None else nz
-    d0 = depth[rows, cols].astype(np.float64)
+    edge, the image border or a hole in the depth. ``nz`` / ``win`` as for ``occluded_fraction``."""
+    win = win or _window(depth, mask, mask_nonzero(mask) if nz is None else nz)
+    if win is None:
+        return np.zeros((0, 2))
+    d0 = win.depth.astype(np.float64)
     out = []
-    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        r2, c2 = rows + dy, cols + dx
-        inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
-        r2, c2 = np.clip(r2, 0, h - 1), np.clip(c2, 0, w - 1)
-        nd = depth[r2, c2].astype(np.float64)
-        with np.errstate(invalid="ignore"):
-            edge = inside & ~mask[r2, c2] & valid_depth(nd, min_depth, max_depth) & ~(nd < d0 - OCCLUSION_STEP_M)
-        out.append(np.stack([cols[edge] + 0.5 * dx, rows[edge] + 0.5 * dy], axis=1))
+    with np.errstate(invalid="ignore"):
+        for dy, dx, nm, nd in _neighbours(win):
+            edge = win.mask & ~nm & valid_depth(nd, min_depth, max_depth) & ~(nd < d0 - OCCLUSION_STEP_M)
+            rr, cc = np.nonzero(edge)
+            out.append(np.stack([cc + win.c0 + 0.5 * dx, rr + win.r0 + 0.5 * dy], axis=1))
     return np.concatenate(out).astype(np.float64)
 
 
-def _amodal_centre(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
-                   rows: np.ndarray, cols: np.ndarray, pts: np.ndarray,
-                   nz: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+def _amodal_centre(K: np.ndarray, sil: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                   pts: np.ndarray) -> np.ndarray | None:
     """The centre (camera frame) of a convex, roughly ellipsoidal object partly hidden by something nearer,
     or None when its visible outline does not determine one.
 
@@ -346,7 +383,6 @@ def _amodal_centre(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_depth
     """
     import cv2
 
-    sil = silhouette_points(depth, mask, min_depth, max_depth, nz)
     if len(sil) < AMODAL_MIN_POINTS:
         return None
     (u0, v0), (ew, eh), ang = cv2.fitEllipseDirect(sil.astype(np.float32))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -535,7 +536,7 @@ def held_by(points_base: np.ndarray | None, grippers: GripperStates, f: int, rad
         if not (np.isfinite(grippers.axis[f, e]).all() and np.isfinite(grippers.approach[f, e]).all()):
             continue
         rel = points_base - grippers.tcp[f, e]
-        d = float(np.min(np.linalg.norm(rel, axis=1)))
+        d = math.sqrt(float(np.min(np.einsum("ij,ij->i", rel, rel))))
         if d > radius or d >= best_d:  # not within reach (or another gripper is nearer): the rest is moot
             continue
         across = np.abs(rel @ grippers.axis[f, e])
