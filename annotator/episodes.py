@@ -36,17 +36,22 @@ def episode_id(log: Path) -> str:
     return Path(Path(log).resolve().name).stem
 
 
+def require_log(log: Path) -> None:
+    """LogError unless ``log`` exists."""
+    if not Path(log).exists():
+        raise LogError(f"{log}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder")
+
+
 def plan_episodes(log: Path, cfg: PipelineConfig) -> list[EpisodePlan]:
     """The episodes of ``log`` under ``cfg.episodes`` (LogError / TopicError naming the log and key)."""
     log = Path(log)
+    require_log(log)
     stem = episode_id(log)
     ep = cfg.episodes
     if ep.split == "none":
         return [EpisodePlan(log, stem)]
     from annotator.sources import normalize_topic, open_log
 
-    if not log.exists():
-        raise LogError(f"{log}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder")
     with open_log(log) as src:
         topics = src.topics()
         if ep.split == "topic":

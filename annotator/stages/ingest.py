@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from annotator.config import PipelineConfig
-from annotator.episodes import EpisodePlan, plan_episodes
+from annotator.episodes import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.workdir import Workdir, atomic_write_json
 
@@ -478,16 +478,10 @@ def ingest_logs(
     Stats carry ``skipped: True`` when the episode's marker was current and nothing was read.
     """
     work.save_pipeline(cfg)
+    config_hash = cfg.section_hash(*CONFIG_SECTIONS)
     seen: dict[str, Path] = {}
     for item in logs:
-        if isinstance(item, EpisodePlan):
-            plans = [item]
-        else:
-            if not Path(item).exists():
-                raise LogError(
-                    f"{item}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
-                )
-            plans = plan_episodes(Path(item), cfg)
+        plans = [item] if isinstance(item, EpisodePlan) else plan_episodes(Path(item), cfg)
         for plan in plans:
             log, ep = Path(plan.log), plan.episode
             if ep in seen:
@@ -496,28 +490,24 @@ def ingest_logs(
                     "different names"
                 )
             seen[ep] = log
-            if not log.exists():
-                raise LogError(
-                    f"{log}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
-                )
-            config_hash = cfg.section_hash(*CONFIG_SECTIONS)
+            require_log(log)  # a plan given as such may name a log that is gone since
             input_hash = log_hash(log) + (f":{plan.start_ns}-{plan.end_ns}" if plan.split else "")
             if work.is_current(ep, STAGE, config_hash, input_hash):
                 rec = work.done_record(ep, STAGE) or {}
                 yield ep, {**rec.get("stats", {}), "skipped": True}
                 continue
-            stats = ingest_one(log, ep, cfg, work, plan)
+            stats = ingest_one(plan, cfg, work)
             work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
             yield ep, {**stats, "skipped": False}
 
 
-def ingest_one(
-    log: Path, episode: str, cfg: PipelineConfig, work: Workdir, plan: EpisodePlan | None = None
-) -> dict[str, Any]:
-    """Read one log (an episode ``plan``'s window of it) into ``W/episodes/<episode>/ingest``
+def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
+    """Read one episode (its log, or its window of a split log) into ``W/episodes/<episode>/ingest``
     (atomically); return the stats."""
-    window = (plan.start_ns, plan.end_ns) if plan is not None and plan.split else None
     from annotator.sources import normalize_topic, open_log
+
+    log, episode = Path(plan.log), plan.episode
+    window = (plan.start_ns, plan.end_ns) if plan.split else None
 
     with open_log(log) as src:
         topics = src.topics()
