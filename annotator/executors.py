@@ -432,17 +432,19 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
     work = Workdir(opts.work)
     work.save_pipeline(cfg)
     logs = sorted({Path(p).resolve() for p in opts.logs})
-    stems = [episode_id(p) for p in logs]
-    dup = {i for i in stems if stems.count(i) > 1}
-    if dup:
-        name = sorted(dup)[0]
-        both = [str(p) for p, i in zip(logs, stems, strict=True) if i == name]
-        raise ConfigError(f"{both[0]} and {both[1]} map to the same episode id '{name}'; rename one of them")
-    units, unplanned = _plan_all(logs, cfg, work)
-    ids = [u.episode for u in units] + [o.episode for o in unplanned]
-    dup = {i for i in ids if ids.count(i) > 1}
-    if dup:
-        raise ConfigError(f"two logs give the episode id '{sorted(dup)[0]}'; rename one of them")
+    units, unplannable = _plan_all(logs, cfg)
+    owners: dict[str, list[Path]] = {}
+    for ep, log in [(u.episode, u.log) for u in units] + [(episode_id(p), p) for p, _ in unplannable]:
+        owners.setdefault(ep, []).append(log)
+    clash = sorted(ep for ep, of in owners.items() if len(of) > 1)
+    if clash:
+        a, b = owners[clash[0]][:2]
+        raise ConfigError(f"{a} and {b} map to the same episode id '{clash[0]}'; rename one of them")
+    unplanned = [  # a log that cannot be split is a failed episode of its own
+        _failed(work, p, episode_id(p), "ingest", {}, str(err), f"error: {err}\n", time.perf_counter(), {})
+        for p, err in unplannable
+    ]
+    ids = list(owners)
     outcomes: list[EpisodeOutcome] = []
     bar = _Progress(work, ids)
     shards = _ShardFeed(work, cfg, opts, sorted(ids))
@@ -467,17 +469,16 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
     return RunResult(tuple(outcomes), summary, time.perf_counter() - t0)
 
 
-def _plan_all(logs: list[Path], cfg: PipelineConfig, work: Workdir) -> tuple[list[EpisodePlan], list[EpisodeOutcome]]:
-    """Every log's episodes (``[episodes]``); a log that cannot be split is a failed episode of its own."""
+def _plan_all(logs: list[Path], cfg: PipelineConfig) -> tuple[list[EpisodePlan], list[tuple[Path, AnnotatorError]]]:
+    """Every log's episodes (``[episodes]``), and the logs that cannot be planned with their errors."""
     units: list[EpisodePlan] = []
-    failed: list[EpisodeOutcome] = []
+    unplannable: list[tuple[Path, AnnotatorError]] = []
     for log in logs:
         try:
             units += plan_episodes(log, cfg)
         except AnnotatorError as err:
-            t0 = time.perf_counter()
-            failed.append(_failed(work, log, episode_id(log), "ingest", {}, str(err), f"error: {err}\n", t0, {}))
-    return units, failed
+            unplannable.append((log, err))
+    return units, unplannable
 
 
 class _ShardFeed:
