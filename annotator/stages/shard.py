@@ -862,6 +862,7 @@ class ShardBuilder:
         self.tasks: list[str] = []
         self.shard_files: list[str] = []
         self.rows = 0
+        self._wopts: dict[str, Any] = {}
         self._writer: pq.ParquetWriter | None = None
         self._current = ""
         self._cm: Any = None
@@ -955,11 +956,7 @@ def build_shards(work: Workdir, cfg: PipelineConfig, episodes: list[str], out: P
     episodes = sorted(episodes)
     if not episodes:
         raise WorkdirError(f"{work.root}: no episodes to shard")
-    for ep in episodes:
-        for stage in ("ingest", "align", "graph", "cot"):
-            work.require(ep, stage)
-    plan_cameras(work, cfg, episodes)  # every episode's cameras agree, before anything is written
-    with ShardBuilder(work, cfg, out) as builder:
+    with ShardBuilder(work, cfg, out) as builder:  # each add checks its episode; an error keeps nothing
         for ep in episodes:
             builder.add(ep)
         return builder.finish()
