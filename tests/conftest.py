@@ -31,6 +31,11 @@ def pipeline_for(task: str) -> Path:
     return PIPELINES / f"sim_{task}.toml"
 
 
+def pipeline_text(task: str = "food_preparation") -> str:
+    """The sim pipeline's TOML with its URDF path made absolute, to be edited and written elsewhere."""
+    return pipeline_for(task).read_text().replace('urdf = "../', f'urdf = "{ROOT}/')
+
+
 @pytest.fixture(scope="session")
 def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
     """Factory of simulated logs, cached per argument set: ``sim_log(task=..., variant=..., fmt=...)``."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from conftest import pipeline_for, pipeline_text
 
 from annotator import rosmsg
 from annotator.config import PipelineConfig, load_pipeline
@@ -17,7 +18,6 @@ from annotator.episodes import EpisodePlan, plan_episodes
 from annotator.errors import ConfigError, LogError, TopicError
 from annotator.executors import RunOptions, run_pipeline
 from annotator.workdir import Workdir
-from tests.conftest import pipeline_for
 
 MARKER = "/episode_start"
 PAUSE_NS = 5_000_000_000  # between the two demonstrations
@@ -157,9 +157,8 @@ def test_a_log_without_the_marker_fails_alone(
 
 
 def test_a_marker_split_needs_its_topic(tmp_path: Path) -> None:
-    text = pipeline_for("food_preparation").read_text() + '\n[episodes]\nsplit = "topic"\n'
     p = tmp_path / "p.toml"
-    p.write_text(text.replace('urdf = "../', f'urdf = "{pipeline_for("food_preparation").parent}/../'))
+    p.write_text(pipeline_text() + '\n[episodes]\nsplit = "topic"\n')
     with pytest.raises(ConfigError, match=r"\[episodes\] topic: split = \"topic\" needs the marker topic"):
         load_pipeline(p)
 

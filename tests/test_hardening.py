@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import ROOT, pipeline_for
+from conftest import ROOT, pipeline_for, pipeline_text
 
 from annotator import rosmsg
 from annotator.config import PipelineConfig, load_pipeline
@@ -412,7 +412,7 @@ def test_depth_zero_in_every_frame_is_an_error(short_log: Path, tmp_path: Path) 
 
 
 def _toml(tmp_path: Path, edit: Callable[[str], str]) -> Path:
-    text = PIPELINE.read_text().replace('urdf = "../', f'urdf = "{ROOT}/')
+    text = pipeline_text()
     path = tmp_path / "p.toml"
     path.write_text(edit(text))
     return path

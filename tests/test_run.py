@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 from _run_helpers import PIPELINE, copy_work, start_python, tree_bytes, two_episode_template, wait_for
-from conftest import ROOT
+from conftest import ROOT, pipeline_text
 
 from annotator.config import load_pipeline
 from annotator.errors import ConfigError, MissingExtraError
@@ -80,7 +80,7 @@ def test_config_change_redoes_that_stage_and_later_ones(
     assert run(logs, work, tmp_path / "S", workers=1).ok
     cot_before = {p.stem: (work / "episodes" / p.stem / "cot" / "cot.parquet").read_bytes() for p in logs}
     toml = tmp_path / "p.toml"
-    text = PIPELINE.read_text().replace('urdf = "../', f'urdf = "{ROOT}/')
+    text = pipeline_text()
     assert "seed = 0" not in text
     toml.write_text(text.replace("[cot]\n", "[cot]\nseed = 7\n"))
 
@@ -118,7 +118,7 @@ def test_upstream_config_change_redoes_from_that_stage_on(
     work, out = tmp_path / "W", tmp_path / "S"
     first = run((log,), work, out, workers=1)
     assert all(counts(first, s) == (1, 0, 0) for s in ("ingest", "align", "graph", "cot")), first.render()
-    text = PIPELINE.read_text().replace('urdf = "../', f'urdf = "{ROOT}/')
+    text = pipeline_text()
     toml = tmp_path / "p.toml"
     edits: list[tuple[Callable[[str], str], tuple[str, ...]]] = [
         (lambda t: t.replace("[graph]\n", "[graph]\nmin_score = 0.5\n"), ("graph", "cot")),
