@@ -126,7 +126,7 @@ def shard(
     episode: EpisodeOpt = None,
 ) -> None:
     """Join frames, graphs and CoT into Parquet shards with meta/ (info, episodes, stats, split)."""
-    from annotator.stages.shard import build_shards
+    from annotator.shards.builder import build_shards
 
     wd, cfg, eps = _episodes(work, episode)
     summary = build_shards(wd, cfg, eps, out)  # type: ignore[arg-type]

@@ -511,7 +511,7 @@ class _ShardFeed:
             return
         try:
             if self.builder is None:
-                from annotator.stages.shard import ShardBuilder
+                from annotator.shards.builder import ShardBuilder
 
                 remove_stale_temporaries(self.opts.out.parent, prefix=f".{self.opts.out.name}.")
                 self.builder = ShardBuilder(self.work, self.cfg, self.opts.out).__enter__()

@@ -15,7 +15,6 @@ link moves, the mount is composed with FK: ``T_base_cam = T_base_link(q) @ T_lin
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,62 +23,7 @@ from typing import Any
 import numpy as np
 
 from annotator.errors import GeometryError, RobotModelError
-
-# --------------------------------------------------------------------------------- small geometry
-
-
-def quat_xyzw_to_matrix(q: Sequence[float]) -> np.ndarray:
-    """Rotation matrix (3x3 float64) of a unit quaternion given as x, y, z, w (normalised here)."""
-    x, y, z, w = (float(v) for v in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if n == 0.0 or not math.isfinite(n):
-        raise GeometryError(f"quaternion {list(q)} is not a rotation")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def rpy_to_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z): R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def make_transform(rotation: np.ndarray, translation: Sequence[float]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rotation
-    T[:3, 3] = np.asarray(translation, dtype=np.float64)
-    return T
-
-
-def invert_transform(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms (..., 4, 4)."""
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``p_to = T_to_from @ p_from`` for points (..., 3) and a transform (4, 4) or (..., 4, 4)."""
-    return np.einsum("...ij,...j->...i", T[..., :3, :3], points) + T[..., :3, 3]
-
+from annotator.geometry import invert_transform, make_transform, quat_xyzw_to_matrix, rpy_to_matrix
 
 # --------------------------------------------------------------------------------- the robot model
 
@@ -379,19 +323,32 @@ def tf_static_lookup(tf_static: Sequence[dict[str, Any]]) -> dict[str, tuple[str
     return out
 
 
-def resolve_mount(model: RobotModel, tf_static: Sequence[dict[str, Any]], frame: str, where: str = "tf_static") -> CameraMount:
-    """Walk /tf_static parents from ``frame`` up to a URDF link (the base frame ends the walk)."""
+def walk_tf_static(
+    tf_static: Sequence[dict[str, Any]], frame: str, stop: str, where: str = "tf_static"
+) -> tuple[str, np.ndarray, tuple[str, ...]]:
+    """Follow /tf_static parents from ``frame`` until ``stop`` or a frame without a parent.
+
+    Returns the frame reached, ``T_<reached>_<frame>`` and the frames walked (``frame`` first). A loop
+    is a GeometryError naming ``where``: the one tf walk of the package (``resolve_mount``, the shards'
+    info.json extrinsics).
+    """
     lookup = tf_static_lookup(tf_static)
     T = np.eye(4)
     cur = frame.lstrip("/")
     path = [cur]
-    while cur in lookup and cur != model.base_frame:
+    while cur in lookup and cur != stop:
         parent, T_parent_cur = lookup[cur]
         T = T_parent_cur @ T
         cur = parent
         if cur in path:
             raise GeometryError(f"{where}: frame '{frame}': /tf_static has a loop through '{cur}'")
         path.append(cur)
+    return cur, T, tuple(path)
+
+
+def resolve_mount(model: RobotModel, tf_static: Sequence[dict[str, Any]], frame: str, where: str = "tf_static") -> CameraMount:
+    """Walk /tf_static parents from ``frame`` up to a URDF link (the base frame ends the walk)."""
+    cur, T, path = walk_tf_static(tf_static, frame, model.base_frame, where)
     if not model.has_link(cur):
         if len(path) == 1:
             raise GeometryError(
@@ -402,7 +359,7 @@ def resolve_mount(model: RobotModel, tf_static: Sequence[dict[str, Any]], frame:
             f"{where}: camera frame '{frame}' hangs from '{cur}' in /tf_static, which is not a link of "
             f"{model.urdf}; fix the URDF or the mount"
         )
-    return CameraMount(frame, cur, T, tuple(path))
+    return CameraMount(frame, cur, T, path)
 
 
 def camera_poses(model: RobotModel, mount: CameraMount, q: np.ndarray) -> np.ndarray:

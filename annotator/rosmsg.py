@@ -21,6 +21,8 @@ from numpy.typing import ArrayLike, NDArray
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from annotator.geometry import quat_xyzw_from_matrix
+
 TYPESTORE: Typestore = get_typestore(Stores.ROS2_HUMBLE)
 
 # Message types of ROS 2 that ROS 1 Noetic's store lacks, with their ROS 1 definition.
@@ -195,21 +197,6 @@ def joint_state(
     return JointState(
         header=header(stamp_ns, frame_id), name=list(names), position=pos, velocity=vel, effort=eff
     )
-
-
-def quat_xyzw_from_matrix(R: ArrayLike) -> NDArray[np.float64]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
-    return np.asarray(-q if q[3] < 0 else q, dtype=np.float64)
-
-
-def matrix_from_quat_xyzw(q: ArrayLike) -> NDArray[np.float64]:
-    """3x3 rotation matrix of a quaternion (x, y, z, w) (normalised first)."""
-    from scipy.spatial.transform import Rotation
-
-    return np.asarray(Rotation.from_quat(np.asarray(q, dtype=np.float64)).as_matrix(), dtype=np.float64)
 
 
 def transform_stamped(parent: str, child: str, T_parent_child: ArrayLike, stamp_ns: int) -> Any:

@@ -24,6 +24,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from annotator import schemas
+from annotator.shards import columns as C
 
 KNOWN_SCHEMA_VERSIONS = (1,)
 CHECKS = (
@@ -40,7 +41,7 @@ CHECKS = (
 )
 STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99")
 JPEG_SOI, JPEG_EOI, PNG_MAGIC = b"\xff\xd8", b"\xff\xd9", b"\x89PNG\r\n\x1a\n"
-FINITE_COLUMNS = ("timestamp", "observation.state", "action", "graph.node_positions")
+FINITE_COLUMNS = (C.TIMESTAMP, C.OBSERVATION_STATE, C.ACTION, C.GRAPH_NODE_POSITIONS)
 
 
 @dataclass
@@ -270,13 +271,13 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
             _check_finite(report, fpath, t, row0)
             _check_images(report, fpath, t, row0, image_cols, sample)
             _check_depth(report, fpath, t, row0, depth_cols, sample)
-            if "observation.state" in t.schema.names:
-                st = _flat(t.column("observation.state"))
+            if C.OBSERVATION_STATE in t.schema.names:
+                st = _flat(t.column(C.OBSERVATION_STATE))
                 if n and st.size % n == 0:
                     state_acc.add(st.reshape(n, -1))
-            if "action" in t.schema.names and "action_is_pad" in t.schema.names:
-                act = _flat(t.column("action"))
-                pad = _flat(t.column("action_is_pad")).astype(bool)
+            if C.ACTION in t.schema.names and C.ACTION_IS_PAD in t.schema.names:
+                act = _flat(t.column(C.ACTION))
+                pad = _flat(t.column(C.ACTION_IS_PAD)).astype(bool)
                 if pad.size and act.size % pad.size == 0:
                     action_acc.add(act.reshape(pad.size, -1)[~pad])
             row0 += n
@@ -295,14 +296,14 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
             report,
             path / "meta" / "stats.json",
             stats,
-            {"observation.state": state_acc, "action": action_acc},
+            {C.OBSERVATION_STATE: state_acc, C.ACTION: action_acc},
         )
     return report
 
 
 def _where(fpath: Path, t: pa.Table, row0: int, i: int) -> str:
-    ep = t.column("episode_index")[i].as_py() if "episode_index" in t.schema.names else "?"
-    fr = t.column("frame_index")[i].as_py() if "frame_index" in t.schema.names else "?"
+    ep = t.column(C.EPISODE_INDEX)[i].as_py() if C.EPISODE_INDEX in t.schema.names else "?"
+    fr = t.column(C.FRAME_INDEX)[i].as_py() if C.FRAME_INDEX in t.schema.names else "?"
     return f"{fpath}: row {row0 + i} (episode {ep}, frame {fr})"
 
 
@@ -319,12 +320,12 @@ def _check_indices(
     expect_index: int,
 ) -> None:
     cols = t.schema.names
-    if not all(c in cols for c in ("episode_index", "frame_index", "index")):
+    if not all(c in cols for c in (C.EPISODE_INDEX, C.FRAME_INDEX, C.INDEX)):
         return
-    ep = t.column("episode_index").to_numpy()
-    fr = t.column("frame_index").to_numpy()
-    ix = t.column("index").to_numpy()
-    st = t.column("stamp_ns").to_numpy() if "stamp_ns" in cols else None
+    ep = t.column(C.EPISODE_INDEX).to_numpy()
+    fr = t.column(C.FRAME_INDEX).to_numpy()
+    ix = t.column(C.INDEX).to_numpy()
+    st = t.column(C.STAMP_NS).to_numpy() if C.STAMP_NS in cols else None
     for i in range(t.num_rows):
         e = int(ep[i])
         meta = eps.get(e)

@@ -35,7 +35,7 @@ def main() -> None:
     from _synthetic import make_work
     from torch.utils.data import DataLoader
 
-    from annotator.stages.shard import build_shards
+    from annotator.shards.builder import build_shards
     from annotator.train.dataset import DatasetOptions, ShardDataset, collate
 
     torch.set_num_threads(1)

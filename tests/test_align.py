@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from annotator import artifacts
 from annotator.config import PipelineConfig, load_pipeline
 from annotator.errors import AlignmentError, StampError
 from annotator.schemas import check_table, schema
@@ -172,7 +173,7 @@ def make_episode(work: Workdir, cfg: PipelineConfig, seed: int = 0, renders: int
 
 
 def frames(work: Workdir) -> pa.Table:
-    return align.read_frames(work.stage_dir(EP, "align") / align.FRAMES_FILE)
+    return artifacts.read_frames(work.stage_dir(EP, "align") / artifacts.FRAMES_FILE)
 
 
 def col(table: pa.Table, name: str) -> np.ndarray:
@@ -218,7 +219,7 @@ def test_pairs_by_render_flags_drops_and_interpolates(tmp_path: Path, cfg: Pipel
     assert (col(t, "valid") == (required & col(t, "state.valid") & col(t, "command.valid"))).all()
     assert not col(t, "valid").all() and col(t, "valid").any()
 
-    rep = json.loads((work.stage_dir(EP, "align") / align.REPORT_FILE).read_text())
+    rep = json.loads((work.stage_dir(EP, "align") / artifacts.REPORT_FILE).read_text())
     assert rep == stats["report"]
     for cam in cfg.cameras:
         s = rep["streams"][f"{cam}.rgb"]
@@ -237,7 +238,7 @@ def test_commands_in_effect_and_blocks(tmp_path: Path, cfg: PipelineConfig) -> N
     t = frames(work)
     ref = col(t, "stamp_ns")
     c_t = ep.command_t
-    k = align.frame_meta(t)["block_k"]
+    k = artifacts.frame_meta(t)["block_k"]
     block, mask, bstamps = col(t, "command.block"), col(t, "command.block_mask"), col(t, "command.block_stamps_ns")
     assert block.shape == (t.num_rows, k, 16)
     counts = mask.sum(axis=1)
@@ -350,7 +351,7 @@ def test_stamp_errors_name_file_topic_and_row(tmp_path: Path, cfg: PipelineConfi
         align.run(EP, cfg, work)
     # The failed run left the previous (log-clock) output in place and no temporary folder.
     assert sorted(p.name for p in work.episode_dir(EP).iterdir()) == ["align", "ingest"]
-    assert align.frame_meta(frames(work))["clock"] == "log"
+    assert artifacts.frame_meta(frames(work))["clock"] == "log"
 
 
 def test_missing_joint_and_no_overlap_are_alignment_errors(tmp_path: Path, cfg: PipelineConfig) -> None:
@@ -401,7 +402,7 @@ def test_rerun_is_byte_identical_and_cli_prints_summary(tmp_path: Path, cfg: Pip
     first = {p.name: p.read_bytes() for p in work.stage_dir(EP, "align").iterdir() if p.name != "DONE.json"}
     run_stage("align", EP, cfg, work, force=True)
     second = {p.name: p.read_bytes() for p in work.stage_dir(EP, "align").iterdir() if p.name != "DONE.json"}
-    assert first == second and set(first) == {align.FRAMES_FILE, align.REPORT_FILE}
+    assert first == second and set(first) == {artifacts.FRAMES_FILE, artifacts.REPORT_FILE}
     # A user error is one line on stderr and exit 2.
     make_episode(work, cfg, joint_names=lambda i, names: [n for n in names if n != "left_joint1"])
     out = subprocess.run([*cmd, "--force"], capture_output=True, text=True, env=env, cwd=ROOT)
@@ -474,7 +475,7 @@ def test_explicit_tolerance_refuses_farther_partners(tmp_path: Path, cfg: Pipeli
     tight = dataclasses.replace(cfg, align=dataclasses.replace(cfg.align, camera_tolerance_ms=0.2))
     stats = align.run(EP, tight, work)
     t = frames(work)
-    assert stats["tolerance_ms"] == 0.2 and align.frame_meta(t)["tolerance_ns"] == 200_000
+    assert stats["tolerance_ms"] == 0.2 and artifacts.frame_meta(t)["tolerance_ns"] == 200_000
     dt = np.array(t["left_wrist.rgb.dt_ns"].to_pylist(), dtype=float)
     valid = col(t, "left_wrist.rgb.valid")
     assert (np.abs(dt[valid]) <= 200_000).all() and np.isnan(dt[~valid]).all()
@@ -505,8 +506,8 @@ def test_sim_wrist_frames_pair_with_the_render_nearest_in_true_time(staged_work:
     """The cameras run on their own clocks (per-camera phase and drift), so a wrist render index is not
     the head's: the truth is the wrist render whose true instant is nearest the head render's."""
     work, episode, streams, meta = sim_streams(staged_work("align"))
-    t = align.read_frames(work.stage_dir(episode, "align") / align.FRAMES_FILE)
-    tol = align.frame_meta(t)["tolerance_ns"]
+    t = artifacts.read_frames(work.stage_dir(episode, "align") / artifacts.FRAMES_FILE)
+    tol = artifacts.frame_meta(t)["tolerance_ns"]
     ref = col(t, "stamp_ns")
     h_t, h_render, _ = read_truth(streams, "head")
     h_idx = nearest(h_t, ref)
@@ -543,7 +544,7 @@ def test_sim_wrist_frames_pair_with_the_render_nearest_in_true_time(staged_work:
 def test_sim_state_matches_the_true_trajectory(staged_work: Callable[..., Path]) -> None:
 
     work, episode, streams, _ = sim_streams(staged_work("align"))
-    t = align.read_frames(work.stage_dir(episode, "align") / align.FRAMES_FILE)
+    t = artifacts.read_frames(work.stage_dir(episode, "align") / artifacts.FRAMES_FILE)
     ref = col(t, "stamp_ns")
     h_t, _, h_q = read_truth(streams, "head")
     h_idx = nearest(h_t, ref)
@@ -558,8 +559,8 @@ def test_sim_state_matches_the_true_trajectory(staged_work: Callable[..., Path])
 
 def test_sim_command_blocks_hold_the_samples_between_frames(staged_work: Callable[..., Path]) -> None:
     work, episode, streams, _ = sim_streams(staged_work("align"))
-    t = align.read_frames(work.stage_dir(episode, "align") / align.FRAMES_FILE)
-    joints = list(align.frame_meta(t)["joints"])
+    t = artifacts.read_frames(work.stage_dir(episode, "align") / artifacts.FRAMES_FILE)
+    joints = list(artifacts.frame_meta(t)["joints"])
     cmd = pq.read_table(streams / "joint_command.parquet", columns=["stamp_ns", "name", "position"])
     c_t = cmd["stamp_ns"].to_numpy()
     order = np.argsort(c_t, kind="stable")
@@ -583,5 +584,5 @@ def test_sim_formats_give_identical_frame_tables(staged_work: Callable[..., Path
     tables = {}
     for fmt in ("mcap", "rosbag2", "rosbag1"):
         work, episode, _, _ = sim_streams(staged_work("align", fmt=fmt))
-        tables[fmt] = (work.stage_dir(episode, "align") / align.FRAMES_FILE).read_bytes()
+        tables[fmt] = (work.stage_dir(episode, "align") / artifacts.FRAMES_FILE).read_bytes()
     assert tables["mcap"] == tables["rosbag2"] == tables["rosbag1"]

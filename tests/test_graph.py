@@ -12,12 +12,15 @@ from typing import Any
 import numpy as np
 import pytest
 
+from annotator.artifacts import CALIBRATION_FILE, GRAPH_FILE, read_graph
 from annotator.config import PipelineConfig, load_pipeline
 from annotator.errors import RobotModelError
-from annotator.kinematics import RobotModel, invert_transform, transform_points
+from annotator.geometry import invert_transform, transform_points
+from annotator.kinematics import RobotModel
 from annotator.perception.backprojection import project
 from annotator.perception.evaluation import evaluate_objects
-from annotator.stages.graph import CALIBRATION_FILE, GRAPH_FILE, build_graphs, load_episode, read_graph
+from annotator.perception.inputs import load_graph_inputs
+from annotator.perception.posegraph import build_graphs
 from annotator.stages.runner import run_stage
 from annotator.workdir import Workdir, read_json
 from tests.conftest import pipeline_for
@@ -138,7 +141,7 @@ def test_default_mode_accuracy_at_320x240(staged_work: Callable[..., Path], tmp_
 
 
 def test_held_object_rule_needs_the_object_between_the_fingers_around_the_tcp() -> None:
-    from annotator.stages.graph import GripperStates, held_by
+    from annotator.perception.grasp import GripperStates, held_by
 
     tcp = np.array([[[0.5, 0.0, 0.8]]])
     states = GripperStates(tcp=tcp, axis=np.array([[[0.0, 1.0, 0.0]]]),
@@ -162,7 +165,7 @@ def test_held_object_rule_needs_the_object_between_the_fingers_around_the_tcp() 
 def test_invalid_depth_keeps_object_nodes_flagged_not_at_the_origin(graphed: tuple[Workdir, str]) -> None:
     work, episode = graphed
     cfg = _cfg(min_depth_m=0.1, max_depth_m=0.3)  # everything on the table is farther than 0.3 m
-    inp = load_episode(episode, cfg, work)
+    inp = load_graph_inputs(episode, cfg, work)
     from annotator.perception.detectors import make_detector
 
     cols, stats = build_graphs(inp, cfg, make_detector(cfg, inp.metadata, episode))
@@ -192,10 +195,10 @@ def _precomputed(work: Workdir, episode: str, cfg: PipelineConfig, path: Path,
     plus, optionally, gripper boxes centred where the TRUE joint vector puts each TCP in the image."""
     from annotator.perception.detectors import SimDetector, segmentation_labels
 
-    inp = load_episode(episode, cfg, work)
+    inp = load_graph_inputs(episode, cfg, work)
     det = SimDetector(segmentation_labels(inp.metadata), cfg.graph.classes)
     from annotator.perception.detectors import DetectorInput
-    from annotator.stages.graph import RowReader, frame_images
+    from annotator.perception.inputs import RowReader, frame_images
 
     images = frame_images(inp, cfg, "head")
     truth_rows = inp.rows("head", "truth")

@@ -15,6 +15,7 @@ from annotator import rosmsg
 from annotator.config import load_pipeline
 from annotator.episodes import episode_id
 from annotator.errors import GeometryError, LogError, TopicError
+from annotator.geometry import quat_xyzw_to_matrix
 from annotator.sim.writers import open_log_writer
 from annotator.stages.ingest import compressed_encoding, ingest_logs, jpeg_size, png_size
 from annotator.workdir import Workdir
@@ -296,7 +297,7 @@ def test_side_files(ingested: dict[str, Path], logs: tuple[dict[str, Path], Trut
         assert (tf["parent"], tf["child"]) == ("base_link", "head_camera_optical_frame")
         np.testing.assert_allclose(tf["translation"], truth.T[:3, 3])
         np.testing.assert_allclose(
-            rosmsg.matrix_from_quat_xyzw(tf["rotation_xyzw"]), truth.T[:3, :3], atol=1e-12
+            quat_xyzw_to_matrix(tf["rotation_xyzw"]), truth.T[:3, :3], atol=1e-12
         )
         meta = json.loads((ing / "metadata.json").read_text())
         assert meta["episode"] == "episode_7" and meta["format"] == fmt

@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 
 from annotator.errors import GeometryError, RobotModelError
+from annotator.geometry import quat_xyzw_to_matrix, transform_points
 from annotator.kinematics import (
     RobotModel,
     camera_poses,
-    quat_xyzw_to_matrix,
     resolve_mount,
-    transform_points,
 )
 from tests.conftest import REALDATA, ROOT
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from annotator.errors import DetectorError, GeometryError, MissingExtraError
-from annotator.kinematics import rpy_to_matrix
+from annotator.geometry import rpy_to_matrix
 from annotator.perception.backprojection import (
     backproject,
     box_center,

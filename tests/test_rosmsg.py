@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from annotator import rosmsg
+from annotator.geometry import quat_xyzw_to_matrix
 
 
 def roundtrip(msg: object) -> object:
@@ -80,7 +81,7 @@ def test_tf_message_carries_T_parent_child() -> None:
     t, q = ts.transform.translation, ts.transform.rotation
     np.testing.assert_allclose([t.x, t.y, t.z], T[:3, 3])
     assert q.w >= 0
-    np.testing.assert_allclose(rosmsg.matrix_from_quat_xyzw([q.x, q.y, q.z, q.w]), R, atol=1e-12)
+    np.testing.assert_allclose(quat_xyzw_to_matrix([q.x, q.y, q.z, q.w]), R, atol=1e-12)
     # a point in the child frame maps into the parent frame: p_parent = T_parent_child @ p_child
     p_child = np.array([0.0, 0.0, 1.0])
     np.testing.assert_allclose(

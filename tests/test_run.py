@@ -21,7 +21,7 @@ from conftest import ROOT, pipeline_text
 from annotator.config import load_pipeline
 from annotator.errors import ConfigError, MissingExtraError
 from annotator.executors import RunOptions, RunResult, run_pipeline, status_report
-from annotator.stages.shard import build_shards
+from annotator.shards.builder import build_shards
 from annotator.validate import validate_shards
 from annotator.workdir import Workdir
 

@@ -16,7 +16,10 @@ from _synthetic import CAMERAS, Synthetic, make_work
 
 from annotator import schemas
 from annotator.errors import WorkdirError
-from annotator.stages.shard import action_chunks, build_shards, depth_to_mm, split_episodes
+from annotator.shards.builder import build_shards
+from annotator.shards.meta import split_episodes
+from annotator.shards.payloads import depth_to_mm
+from annotator.shards.rows import action_chunks
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -167,7 +170,7 @@ import os, signal, sys
 sys.path.insert(0, {str(ROOT / "tests")!r})
 import pyarrow.parquet as pq
 from annotator.workdir import Workdir
-from annotator.stages.shard import build_shards
+from annotator.shards.builder import build_shards
 orig = pq.ParquetWriter.write_table
 calls = []
 def write(self, *a, **k):

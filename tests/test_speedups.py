@@ -10,9 +10,10 @@ import pytest
 from annotator.perception import backprojection as bp
 from annotator.perception.backprojection import mask_nonzero
 from annotator.perception.detectors import DetectorInput, SimDetector
-from annotator.stages.graph import _voxel_means
+from annotator.perception.grasp import voxel_means as _voxel_means
+from annotator.shards.columns import DEPTH_RAW, CameraPlan
+from annotator.shards.payloads import _depth_is_mm_already, depth_to_mm
 from annotator.stages.ingest import _binary_array
-from annotator.stages.shard import DEPTH_RAW, CameraPlan, _depth_is_mm_already, depth_to_mm
 
 
 def _voxel_means_reference(points: np.ndarray, size: float) -> np.ndarray:

@@ -14,7 +14,7 @@ from _synthetic import make_work
 from torch.utils.data import DataLoader
 
 from annotator.errors import WorkdirError
-from annotator.stages.shard import build_shards
+from annotator.shards.builder import build_shards
 from annotator.train.dataset import DatasetOptions, ShardDataset, collate
 from annotator.train.loop import TrainOptions, train_model
 from annotator.train.model import (

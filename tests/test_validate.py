@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from annotator import schemas
 from annotator.cli import app
-from annotator.stages.shard import build_shards
+from annotator.shards.builder import build_shards
 from annotator.validate import validate_shards
 
 FILE = "data/shard-00000.parquet"

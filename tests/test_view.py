@@ -489,7 +489,7 @@ def test_view_work_folder_against_the_stages(staged_work: Any, tmp_path: Path) -
 def test_view_shards(staged_work: Any, tmp_path: Path) -> None:
     import pyarrow.parquet as pq
 
-    from annotator.stages.shard import build_shards
+    from annotator.shards.builder import build_shards
     from annotator.workdir import Workdir
 
     work = Workdir(staged_work("cot"))

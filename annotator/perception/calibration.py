@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from annotator import artifacts
 from annotator.config import PipelineConfig
-from annotator.kinematics import invert_transform, transform_points
+from annotator.geometry import invert_transform, transform_points
 from annotator.perception.backprojection import mask_nonzero, project
 
 # A median distance above this fraction of the image diagonal is flagged "CHECK".
@@ -84,9 +85,9 @@ def gripper_pixel(mask: np.ndarray) -> np.ndarray | None:
 
 def calibration_check(inp: Any, cfg: PipelineConfig, detections: list[list[dict[str, Any]]] | None = None,
                       max_frames: int = 0) -> CalibrationReport:
-    """The check over an episode's frames (``inp``: ``stages.graph.EpisodeInputs``)."""
+    """The check over an episode's frames (``inp``: ``perception.inputs.GraphInputs``)."""
     from annotator.perception.detectors import segmentation_labels
-    from annotator.stages.graph import frame_images
+    from annotator.perception.inputs import frame_images
 
     cam = cfg.graph.camera
     K = inp.K[cam]
@@ -165,16 +166,16 @@ def _detected_gripper(dets: list[dict[str, Any]], ee: str, uv: np.ndarray) -> np
 def calibration_report(work: Any, cfg: PipelineConfig, episode: str) -> CalibrationReport:
     """``annotate calibrate``: the check on one episode's align and ingest outputs (no graph needed)."""
     from annotator.perception.detectors import DetectorInput, make_detector
-    from annotator.stages.graph import frame_images, load_episode
+    from annotator.perception.inputs import frame_images, load_graph_inputs
 
-    inp = load_episode(episode, cfg, work)
+    inp = load_graph_inputs(episode, cfg, work)
     dets = None
     if cfg.graph.detector != "sim":
         # The gripper labels join the classes so that the detector keeps (and YOLO-World prompts) them.
         names = ["gripper", *cfg.robot.end_effectors, *(f"{s}_gripper" for s in SIDES)]
         classes = tuple(dict.fromkeys([*cfg.graph.classes, *names]))
         cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, classes=classes))
-        detector = make_detector(cfg, inp.metadata, episode, str(inp.ingest_dir / "metadata.json"))
+        detector = make_detector(cfg, inp.metadata, episode, str(inp.ingest_dir / artifacts.METADATA_FILE))
         images = frame_images(inp, cfg, cfg.graph.camera)
         dets = []
         for f in range(len(inp.frame_index)):

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from annotator import artifacts
 from annotator.errors import WorkdirError
 
 MOVING_M_PER_S = 0.01
@@ -51,14 +52,14 @@ def true_object_centres(work: Any, episode: str) -> tuple[list[str], np.ndarray,
 
     ingest = work.require(episode, "ingest")
     align = work.require(episode, "align")
-    meta = read_json(ingest / "metadata.json")
+    meta = read_json(ingest / artifacts.METADATA_FILE)
     objects = (meta.get("sim") or {}).get("objects")
     if not objects:
-        raise WorkdirError(f"{ingest / 'metadata.json'}: no sim objects; accuracy needs a simulated episode")
+        raise WorkdirError(f"{ingest / artifacts.METADATA_FILE}: no sim objects; accuracy needs a simulated episode")
     labels = [o["label"] for o in objects]
-    frames = pq.read_table(align / "frames.parquet", columns=["frame_index", "stamp_ns", "truth_object_poses.row"])
+    frames = pq.read_table(align / artifacts.FRAMES_FILE, columns=["frame_index", "stamp_ns", "truth_object_poses.row"])
     rows = frames.column("truth_object_poses.row").fill_null(-1).to_numpy(zero_copy_only=False)
-    poses = pq.read_table(ingest / "streams" / "truth_object_poses.parquet", columns=["stamp_ns", "position"])
+    poses = pq.read_table(artifacts.stream_path(work, episode, "truth_object_poses"), columns=["stamp_ns", "position"])
     pos_all = poses.column("position").to_pylist()
     stamps = poses.column("stamp_ns").to_numpy()
     n = frames.num_rows
@@ -79,10 +80,8 @@ def true_object_centres(work: Any, episode: str) -> tuple[list[str], np.ndarray,
 
 def evaluate_objects(work: Any, episode: str) -> Evaluation:
     """Match each frame's object nodes to the true centres (graph stage output needed)."""
-    from annotator.stages.graph import GRAPH_FILE, read_graph
-
     labels, frame_index, P, speed = true_object_centres(work, episode)
-    g = read_graph(work.require(episode, "graph") / GRAPH_FILE)
+    g = artifacts.read_graph(work.require(episode, "graph") / artifacts.GRAPH_FILE)
     pos = g.column("node_positions").to_pylist()
     types = g.column("node_types").to_pylist()
     lab = g.column("node_labels").to_pylist()

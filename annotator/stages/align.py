@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from annotator import alignment as al
+from annotator.artifacts import FRAMES_FILE, META_ALIGN, REPORT_FILE, STREAMS_DIR
 from annotator.config import PipelineConfig
 from annotator.errors import AlignmentError, StampError, WorkdirError
 from annotator.workdir import Workdir, dumps_json
@@ -33,12 +34,9 @@ from annotator.workdir import Workdir, dumps_json
 if TYPE_CHECKING:
     import pyarrow as pa
 
-FRAMES_FILE = "frames.parquet"
-REPORT_FILE = "report.json"
 CAMERA_KINDS = ("rgb", "depth", "segmentation", "truth")
 # Header and log time further apart than this on a stream is a clock warning.
 CLOCK_DISAGREE_NS = 1_000_000_000
-META_ALIGN = b"graphcot.align"
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -77,7 +75,7 @@ def stream_specs(cfg: PipelineConfig) -> list[StreamSpec]:
 
 
 def _stream_path(src: Path, name: str, topic: str) -> Path:
-    path = src / "streams" / f"{name}.parquet"
+    path = src / STREAMS_DIR / f"{name}.parquet"
     if not path.is_file():
         raise WorkdirError(
             f"{path}: missing (stream '{name}', topic {topic}); rerun 'annotate ingest' with this pipeline"
@@ -224,29 +222,6 @@ def frame_schema(stream_names: list[str], n_joints: int, block_k: int,
     if meta is not None:
         metadata[META_ALIGN] = json.dumps(meta, sort_keys=True).encode()
     return pa.schema(fields, metadata=metadata)
-
-
-def read_frames(path: Path) -> pa.Table:
-    """Read an ``align/frames.parquet`` and check its schema name, version and fixed columns."""
-    import pyarrow.parquet as pq
-
-    from annotator.errors import SchemaError
-    from annotator.schemas import SCHEMA_NAME_KEY, SCHEMA_VERSION_KEY, check_table, schema, version
-
-    table = pq.read_table(path)
-    meta = table.schema.metadata or {}
-    if meta.get(SCHEMA_NAME_KEY) != b"align_frames" or meta.get(SCHEMA_VERSION_KEY) != str(
-        version("align_frames")
-    ).encode():
-        raise SchemaError(f"{path}: not an align_frames table of version {version('align_frames')}; rerun 'annotate align --force'")
-    check_table(table, schema("align_frames"), str(path))
-    return table
-
-
-def frame_meta(table: pa.Table) -> dict[str, Any]:
-    """The alignment metadata (clock, reference, tolerance_ns, joints, block_k, ...) of a frame table."""
-    raw = (table.schema.metadata or {}).get(META_ALIGN)
-    return json.loads(raw) if raw else {}
 
 
 # ----------------------------------------------------------------------------- the stage

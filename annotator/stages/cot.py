@@ -11,6 +11,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from annotator import artifacts
 from annotator.config import PipelineConfig
 from annotator.errors import GeneratorError, WorkdirError
 from annotator.workdir import Workdir
@@ -30,10 +31,10 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
 
     graph_dir = work.require(episode, "graph")
     align_dir = work.require(episode, "align")
-    frames_path = align_dir / "frames.parquet"
-    inputs = load_inputs(episode, graph_dir / "graph.parquet", frames_path, cfg)
+    frames_path = align_dir / artifacts.FRAMES_FILE
+    inputs = load_inputs(episode, graph_dir / artifacts.GRAPH_FILE, frames_path, cfg)
     if inputs.n_frames == 0:
-        raise WorkdirError(f"{graph_dir / 'graph.parquet'}: no frames; rerun 'annotate graph --force'")
+        raise WorkdirError(f"{graph_dir / artifacts.GRAPH_FILE}: no frames; rerun 'annotate graph --force'")
     an = analyse(inputs, cfg)
     langs = [template_language(inputs, cfg, an, t) for t in range(inputs.n_frames)]
     vlm_stats: dict[str, Any] = {}
@@ -53,7 +54,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         schema=schemas.schema("cot"),
     )
     with work.stage_output(episode, "cot") as tmp:
-        pq.write_table(table, tmp / "cot.parquet", compression="zstd")
+        pq.write_table(table, tmp / artifacts.COT_FILE, compression="zstd")
 
     gens = Counter(r.generator for r in records)
     feas = an.feasibility
@@ -114,7 +115,8 @@ def _head_images(episode: str, cfg: PipelineConfig, work: Workdir, frames_path: 
     import pyarrow.parquet as pq
 
     cam = cfg.graph.camera
-    stream = work.require(episode, "ingest") / "streams" / f"{cam}.rgb.parquet"
+    work.require(episode, "ingest")
+    stream = artifacts.stream_path(work, episode, f"{cam}.rgb")
     col = f"{cam}.rgb.row"
     frames = pq.read_table(frames_path, columns=[col]) if col in pq.read_schema(frames_path).names else None
     if frames is None or not stream.is_file():

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from annotator import artifacts
 from annotator.config import PipelineConfig
 from annotator.episodes import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
@@ -545,8 +546,8 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
         sim: dict[str, Any] = {}
         first_image_size: dict[str, tuple[int, int]] = {}
         with work.stage_output(episode, STAGE) as tmp:
-            (tmp / "streams").mkdir()
-            writers = [StreamWriter(p, tmp / "streams" / f"{p.name}.parquet") for p in plans]
+            (tmp / artifacts.STREAMS_DIR).mkdir()
+            writers = [StreamWriter(p, tmp / artifacts.STREAMS_DIR / f"{p.name}.parquet") for p in plans]
             for w in writers:
                 by_topic.setdefault(w.plan.topic, []).append(w)
             wanted = set(by_topic) | set(info_topics) | ({tf_topic} - {""}) | ({md_topic} - {""})
@@ -620,10 +621,10 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
             records = src.metadata()
             if not md_topic and records.get("episode"):
                 sim = _metadata_from_record(records["episode"], f"{log}: MCAP metadata 'episode'")
-            atomic_write_json(tmp / "camera_info.json", {c: cameras[c] for c in sorted(cameras)})
-            atomic_write_json(tmp / "tf_static.json", [tf[k] for k in sorted(tf)])
+            atomic_write_json(tmp / artifacts.CAMERA_INFO_FILE, {c: cameras[c] for c in sorted(cameras)})
+            atomic_write_json(tmp / artifacts.TF_STATIC_FILE, [tf[k] for k in sorted(tf)])
             atomic_write_json(
-                tmp / "metadata.json",
+                tmp / artifacts.METADATA_FILE,
                 {
                     "episode": episode,
                     "source_log": str(Path(log).resolve()),

@@ -25,6 +25,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from annotator.errors import SchemaError, WorkdirError
+from annotator.shards import columns as C
 from annotator.train.tokenizer import IGNORE, PAD, ByteTokenizer
 
 NODE_TYPES = {"joint": 1, "end_effector": 2, "object": 3}  # 0 = padding, 4 = anything else
@@ -44,7 +45,7 @@ class Normalizer:
 
     @classmethod
     def from_stats(cls, stats: dict[str, Any]) -> Normalizer:
-        s, a = stats["observation.state"], stats["action"]
+        s, a = stats[C.OBSERVATION_STATE], stats[C.ACTION]
         return cls(
             np.asarray(s["mean"], np.float32),
             np.asarray(s["std"], np.float32),
@@ -217,7 +218,7 @@ class ShardMeta:
             )
         info = json.loads(info_p.read_text())
         stats = json.loads(stats_p.read_text())
-        for key in ("observation.state", "action"):
+        for key in (C.OBSERVATION_STATE, C.ACTION):
             if key not in stats or "mean" not in stats[key] or "std" not in stats[key]:
                 raise WorkdirError(
                     f"{stats_p}: '{key}' mean/std missing; rerun 'annotate shard --work W --out {root}'"
@@ -241,7 +242,7 @@ class ShardMeta:
 
     @property
     def joints(self) -> int:
-        return int(self.info["features"]["observation.state"]["shape"][0])
+        return int(self.info["features"][C.OBSERVATION_STATE]["shape"][0])
 
     @property
     def horizon(self) -> int:
@@ -271,28 +272,28 @@ def rows_from_table(t: pa.Table, cameras: tuple[str, ...], joints: int, horizon:
     out: list[dict[str, Any]] = []
     if n == 0:
         return out
-    state = np.asarray(pc.list_flatten(t.column("observation.state").combine_chunks()).to_numpy(), np.float32)
+    state = np.asarray(pc.list_flatten(t.column(C.OBSERVATION_STATE).combine_chunks()).to_numpy(), np.float32)
     state = state.reshape(n, joints)
     action = pad = None
-    if "action" in t.schema.names:
-        a = pc.list_flatten(pc.list_flatten(t.column("action").combine_chunks()))
+    if C.ACTION in t.schema.names:
+        a = pc.list_flatten(pc.list_flatten(t.column(C.ACTION).combine_chunks()))
         action = np.asarray(a.to_numpy(), np.float32).reshape(n, horizon, joints)
         pad = np.asarray(
-            pc.list_flatten(t.column("action_is_pad").combine_chunks()).to_numpy(zero_copy_only=False), bool
+            pc.list_flatten(t.column(C.ACTION_IS_PAD).combine_chunks()).to_numpy(zero_copy_only=False), bool
         ).reshape(n, horizon)
-    pos_off, pos_flat = _offsets(t.column("graph.node_positions"))
+    pos_off, pos_flat = _offsets(t.column(C.GRAPH_NODE_POSITIONS))
     pos = np.asarray(pc.list_flatten(pos_flat).to_numpy(), np.float32).reshape(-1, 3)
-    typ_off, typ_flat = _offsets(t.column("graph.node_types"))
+    typ_off, typ_flat = _offsets(t.column(C.GRAPH_NODE_TYPES))
     types = typ_flat.to_pylist()
-    val_off, val_flat = _offsets(t.column("graph.node_valid"))
+    val_off, val_flat = _offsets(t.column(C.GRAPH_NODE_VALID))
     valid = np.asarray(val_flat.to_numpy(zero_copy_only=False), bool)
-    e_off, e_flat = _offsets(t.column("graph.edge_index"))
+    e_off, e_flat = _offsets(t.column(C.GRAPH_EDGE_INDEX))
     edges = np.asarray(pc.list_flatten(e_flat).to_numpy(), np.int64).reshape(-1, 2)
-    task = t.column("task").to_pylist()
-    cot = t.column("cot.text").to_pylist() if "cot.text" in t.schema.names else [""] * n
-    imgs = {c: t.column(f"observation.images.{c}").to_pylist() for c in cameras}
-    ep = t.column("episode_index").to_numpy()
-    fr = t.column("frame_index").to_numpy()
+    task = t.column(C.TASK).to_pylist()
+    cot = t.column(C.COT_TEXT).to_pylist() if C.COT_TEXT in t.schema.names else [""] * n
+    imgs = {c: t.column(C.image_column(c)).to_pylist() for c in cameras}
+    ep = t.column(C.EPISODE_INDEX).to_numpy()
+    fr = t.column(C.FRAME_INDEX).to_numpy()
     for i in range(n):
         row: dict[str, Any] = {
             "episode_index": int(ep[i]),
@@ -357,18 +358,18 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
                 f"{root}: no rows in the '{options.split}' split; use another split or more episodes"
             )
         self.columns = [
-            "episode_index",
-            "frame_index",
-            "task",
-            "cot.text",
-            "observation.state",
-            "action",
-            "action_is_pad",
-            "graph.node_positions",
-            "graph.node_types",
-            "graph.node_valid",
-            "graph.edge_index",
-            *(f"observation.images.{c}" for c in self.cameras),
+            C.EPISODE_INDEX,
+            C.FRAME_INDEX,
+            C.TASK,
+            C.COT_TEXT,
+            C.OBSERVATION_STATE,
+            C.ACTION,
+            C.ACTION_IS_PAD,
+            C.GRAPH_NODE_POSITIONS,
+            C.GRAPH_NODE_TYPES,
+            C.GRAPH_NODE_VALID,
+            C.GRAPH_EDGE_INDEX,
+            *(C.image_column(c) for c in self.cameras),
         ]
 
     def _units(self) -> list[tuple[str, int]]:
@@ -376,7 +377,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
         units = []
         for rel in self.meta.info.get("files", []):
             md = pq.read_metadata(self.meta.root / rel)
-            col = md.schema.names.index("episode_index") if "episode_index" in md.schema.names else None
+            col = md.schema.names.index(C.EPISODE_INDEX) if C.EPISODE_INDEX in md.schema.names else None
             for g in range(md.num_row_groups):
                 st = md.row_group(g).column(col).statistics if col is not None else None
                 if st is not None and st.has_min_max:
@@ -391,7 +392,7 @@ class ShardDataset(IterableDataset[dict[str, torch.Tensor]]):
 
     def read_unit(self, rel: str, group: int) -> list[dict[str, Any]]:
         t = pq.ParquetFile(self.meta.root / rel).read_row_group(group, columns=self.columns)
-        keep = np.isin(t.column("episode_index").to_numpy(), np.fromiter(self.episodes, np.int64))
+        keep = np.isin(t.column(C.EPISODE_INDEX).to_numpy(), np.fromiter(self.episodes, np.int64))
         if not keep.all():
             t = t.filter(pa.array(keep))
         return rows_from_table(t, self.cameras, self.meta.joints, self.meta.horizon)

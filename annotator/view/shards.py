@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from annotator.errors import WorkdirError
+from annotator.shards import columns as C
 from annotator.view.episode import (
     MEDIA_TYPES,
     CameraView,
@@ -61,26 +62,26 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
     joints = tuple(robot.get("joints") or config.get("robot", {}).get("joints") or ())
     shard_file = shards / str(entry["shard"])
     try:
-        t = pq.read_table(shard_file, filters=[("episode_index", "=", int(entry["episode_index"]))])
+        t = pq.read_table(shard_file, filters=[(C.EPISODE_INDEX, "=", int(entry["episode_index"]))])
     except (OSError, ValueError) as err:
         raise WorkdirError(f"{shard_file}: unreadable ({err}); rebuild it with 'annotate shard'") from err
-    t = t.sort_by("frame_index")
+    t = t.sort_by(C.FRAME_INDEX)
     n = t.num_rows
-    frame_index = np.asarray(t.column("frame_index").to_numpy(), dtype=np.int64)
-    stamp_ns = np.asarray(t.column("stamp_ns").to_numpy(), dtype=np.int64)
-    state = list_column(t.column("observation.state").to_pylist(), len(joints))
+    frame_index = np.asarray(t.column(C.FRAME_INDEX).to_numpy(), dtype=np.int64)
+    stamp_ns = np.asarray(t.column(C.STAMP_NS).to_numpy(), dtype=np.int64)
+    state = list_column(t.column(C.OBSERVATION_STATE).to_pylist(), len(joints))
     graph_camera = str(config.get("graph", {}).get("camera", "head"))
 
     cameras = []
     for name, cam in (info.get("cameras") or {}).items():
         cols = cam.get("columns", {})
-        img_col = cols.get("image", f"observation.images.{name}")
+        img_col = cols.get("image", C.image_column(name))
         if img_col not in t.schema.names or cam.get("K") is None:
             continue
         imgs = t.column(img_col).to_pylist()
         have = np.array([i for i, v in enumerate(imgs) if v is not None], dtype=np.int64)
         media = MEDIA_TYPES.get(str(cam.get("rgb_encoding", "jpeg")).lower(), "image/jpeg")
-        ext_col = cols.get("extrinsics", f"observation.extrinsics.{name}")
+        ext_col = cols.get("extrinsics", C.extrinsics_column(name))
         T = None
         if ext_col in t.schema.names:
             T = np.full((n, 4, 4), np.nan)
@@ -121,12 +122,12 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
 
     graphs = []
     for pos, types, labels, valid, edges, dets in zip(
-        col("graph.node_positions"),
-        col("graph.node_types"),
-        col("graph.node_labels"),
-        col("graph.node_valid"),
-        col("graph.edge_index"),
-        col("detections"),
+        col(C.GRAPH_NODE_POSITIONS),
+        col(C.GRAPH_NODE_TYPES),
+        col(C.GRAPH_NODE_LABELS),
+        col(C.GRAPH_NODE_VALID),
+        col(C.GRAPH_EDGE_INDEX),
+        col(C.DETECTIONS),
         strict=True,
     ):
         pts = np.asarray(pos or np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
@@ -142,7 +143,7 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
                 detections=tuple(dets or ()),
             )
         )
-    texts, jsons = col("cot.text"), col("cot.json")
+    texts, jsons = col(C.COT_TEXT), col(C.COT_JSON)
     cot = (
         CotView(
             frames=np.arange(n, dtype=np.int64),

@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from annotator import artifacts
 from annotator.config import PipelineConfig
 from annotator.errors import WorkdirError
 from annotator.view.episode import (
@@ -150,10 +151,10 @@ def kinematic_camera_poses(
 
 def _truth_objects(ingest: Path, rows: np.ndarray | None) -> TruthObjects | None:
     """The simulator's true object poses at the frames align matched them to (labels from metadata)."""
-    path = ingest / "streams" / "truth_object_poses.parquet"
-    if rows is None or not path.is_file() or not (ingest / "metadata.json").is_file():
+    path = ingest / artifacts.STREAMS_DIR / "truth_object_poses.parquet"
+    if rows is None or not path.is_file() or not (ingest / artifacts.METADATA_FILE).is_file():
         return None
-    objects = (read_json(ingest / "metadata.json").get("sim") or {}).get("objects") or []
+    objects = (read_json(ingest / artifacts.METADATA_FILE).get("sim") or {}).get("objects") or []
     if not objects:
         return None
     have = np.nonzero(rows >= 0)[0]
@@ -178,11 +179,11 @@ def _truth_objects(ingest: Path, rows: np.ndarray | None) -> TruthObjects | None
 def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> EpisodeView:
     """The episode's data from every complete stage of the work folder."""
     ingest = work.require(episode, "ingest")
-    streams = ingest / "streams"
+    streams = ingest / artifacts.STREAMS_DIR
     clock = _clock_column(cfg)
     joints = cfg.robot.joints
-    info = read_json(ingest / "camera_info.json") if (ingest / "camera_info.json").is_file() else {}
-    tf_static = read_json(ingest / "tf_static.json") if (ingest / "tf_static.json").is_file() else []
+    info = artifacts.read_optional_json(ingest / artifacts.CAMERA_INFO_FILE, {})
+    tf_static = artifacts.read_optional_json(ingest / artifacts.TF_STATIC_FILE, [])
     stages = ["ingest"]
     ref = cfg.align.reference
 
@@ -193,7 +194,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
     if _done(work, episode, "align"):
         stages.append("align")
         adir = work.stage_dir(episode, "align")
-        ft = _read(adir / "frames.parquet")
+        ft = _read(adir / artifacts.FRAMES_FILE)
         names = ft.schema.names
         frame_index = np.asarray(ft.column("frame_index").to_numpy(), dtype=np.int64)
         stamp_ns = np.asarray(ft.column("stamp_ns").to_numpy(), dtype=np.int64)
@@ -224,8 +225,8 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
                 rows[s] = np.array(
                     [-1 if v is None else int(v) for v in _col(ft, f"{s}.row")], dtype=np.int64
                 )
-        if (adir / "report.json").is_file():
-            align_report = (adir / "report.json").read_text(encoding="utf-8")
+        if (adir / artifacts.REPORT_FILE).is_file():
+            align_report = (adir / artifacts.REPORT_FILE).read_text(encoding="utf-8")
         if n and f"{ref}.rgb" not in rows:
             rows[f"{ref}.rgb"] = np.arange(n)  # the reference defines the frames
     else:
@@ -248,7 +249,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
     pos_of = {int(f): i for i, f in enumerate(frame_index)}
     if _done(work, episode, "graph"):
         stages.append("graph")
-        gt = _read(work.stage_dir(episode, "graph") / "graph.parquet")
+        gt = _read(work.stage_dir(episode, "graph") / artifacts.GRAPH_FILE)
         gframes, graphs = [], []
         cols = {
             c: _col(gt, c)
@@ -353,7 +354,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
     cot = None
     if _done(work, episode, "cot"):
         stages.append("cot")
-        ct = _read(work.stage_dir(episode, "cot") / "cot.parquet")
+        ct = _read(work.stage_dir(episode, "cot") / artifacts.COT_FILE)
         cf, texts, recs = [], [], []
         for fi, text, js in zip(_col(ct, "frame_index"), _col(ct, "text"), _col(ct, "json"), strict=True):
             if fi is None or int(fi) not in pos_of:

@@ -1,0 +1,98 @@
+"""The stage artifacts of a work folder: one home for their file names, metadata keys and readers.
+
+Every module that reads or writes a stage's output (the stages, ``perception/``, ``cot/``, ``view/``,
+the shard builder, ``validate``) names the files through these constants and reads the tables
+through these readers, so a file name or a schema check exists once.
+
+```
+<episode>/ingest/streams/<stream>.parquet   stream_path(work, episode, stream)
+<episode>/ingest/camera_info.json           CAMERA_INFO_FILE
+<episode>/ingest/tf_static.json             TF_STATIC_FILE
+<episode>/ingest/metadata.json              METADATA_FILE
+<episode>/align/frames.parquet              FRAMES_FILE (schema align_frames; META_ALIGN), read_frames
+<episode>/align/report.json                 REPORT_FILE
+<episode>/graph/graph.parquet               GRAPH_FILE (schema graph; META_GRAPH), graph_schema, read_graph
+<episode>/graph/calibration.json            CALIBRATION_FILE
+<episode>/cot/cot.parquet                   COT_FILE (schema cot)
+```
+The folder layout around them (markers, status, logs) is ``workdir.Workdir``'s.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from annotator.errors import SchemaError
+from annotator.workdir import Workdir, read_json
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+# ingest
+STREAMS_DIR = "streams"
+CAMERA_INFO_FILE = "camera_info.json"
+TF_STATIC_FILE = "tf_static.json"
+METADATA_FILE = "metadata.json"
+# align
+FRAMES_FILE = "frames.parquet"
+REPORT_FILE = "report.json"
+META_ALIGN = b"graphcot.align"  # schema metadata key of the frame table: the alignment's JSON parameters
+# graph
+GRAPH_FILE = "graph.parquet"
+CALIBRATION_FILE = "calibration.json"
+META_GRAPH = b"graphcot.graph"  # schema metadata key of the graph table: camera, detector, depth mode, ...
+# cot
+COT_FILE = "cot.parquet"
+
+
+def stream_path(work: Workdir, episode: str, stream: str) -> Path:
+    """``ingest/streams/<stream>.parquet`` of ``episode`` (``stream``: e.g. ``head.rgb``, ``joint_state``)."""
+    return work.stage_dir(episode, "ingest") / STREAMS_DIR / f"{stream}.parquet"
+
+
+def read_optional_json(path: Path, default: Any) -> Any:
+    """A JSON file of the work folder, or ``default`` when it is absent (optional ingest outputs)."""
+    return read_json(path) if path.is_file() else default
+
+
+def _read_checked(path: Path, name: str, stage: str) -> pa.Table:
+    import pyarrow.parquet as pq
+
+    from annotator.schemas import SCHEMA_NAME_KEY, SCHEMA_VERSION_KEY, check_table, schema, version
+
+    table = pq.read_table(path)
+    meta = table.schema.metadata or {}
+    if meta.get(SCHEMA_NAME_KEY) != name.encode() or meta.get(SCHEMA_VERSION_KEY) != str(version(name)).encode():
+        article = "an" if name[0] in "aeiou" else "a"
+        raise SchemaError(f"{path}: not {article} {name} table of version {version(name)}; "
+                          f"rerun 'annotate {stage} --force'")
+    check_table(table, schema(name), str(path))
+    return table
+
+
+def read_frames(path: Path) -> pa.Table:
+    """Read an ``align/frames.parquet`` and check its schema name, version and fixed columns."""
+    return _read_checked(path, "align_frames", "align")
+
+
+def frame_meta(table: pa.Table) -> dict[str, Any]:
+    """The alignment metadata (clock, reference, tolerance_ns, joints, block_k, ...) of a frame table."""
+    raw = (table.schema.metadata or {}).get(META_ALIGN)
+    return json.loads(raw) if raw else {}
+
+
+def graph_schema(meta: dict[str, Any]) -> pa.Schema:
+    """The graph table's schema with the stage's parameters ``meta`` under META_GRAPH."""
+    from annotator.schemas import schema
+
+    base = schema("graph")
+    md = dict(base.metadata or {})
+    md[META_GRAPH] = json.dumps(meta, sort_keys=True).encode()
+    return base.with_metadata(md)
+
+
+def read_graph(path: Path) -> pa.Table:
+    """Read a ``graph/graph.parquet`` and check its schema name, version and columns."""
+    return _read_checked(path, "graph", "graph")

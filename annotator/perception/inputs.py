@@ -1,0 +1,256 @@
+"""The graph stage's inputs of one episode: the frame table, forward kinematics, camera poses and images.
+
+``load_graph_inputs`` reads ``align/frames.parquet`` and the ingest stage's camera_info.json,
+tf_static.json and metadata.json, evaluates forward kinematics of every frame's joint vector in one
+batched call (joint and end-effector nodes, camera poses: the ``/tf_static`` mount composed with FK)
+and returns a ``GraphInputs``; ``frame_images`` gives a frame's depth, colour and segmentation,
+each decoded when first read. Used by the graph stage and the calibration check.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from annotator import artifacts
+from annotator.config import PipelineConfig
+from annotator.errors import GeometryError, WorkdirError
+from annotator.workdir import Workdir
+
+
+class RowReader:
+    """Random access to rows of an ingest image table, one cached row group at a time."""
+
+    COLUMNS = ["stamp_ns", "encoding", "width", "height", "step", "data"]
+
+    def __init__(self, path: Path) -> None:
+        import pyarrow.parquet as pq
+
+        if not path.is_file():
+            raise WorkdirError(f"{path}: missing; rerun 'annotate ingest' with this pipeline")
+        self.path = path
+        self.file = pq.ParquetFile(path)
+        sizes = [self.file.metadata.row_group(g).num_rows for g in range(self.file.num_row_groups)]
+        self.starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._group = -1
+        self._cols: dict[str, Any] = {}
+
+    def row(self, i: int, columns: list[str] | None = None) -> dict[str, Any]:
+        """Row ``i`` (all of COLUMNS, or just ``columns``); a row group's column is read once, when first asked."""
+        g = int(np.searchsorted(self.starts, i, side="right") - 1)
+        if not (0 <= i < self.starts[-1]):
+            raise WorkdirError(f"{self.path}: row {i} does not exist; rerun 'annotate align --force'")
+        if g != self._group:
+            self._cols = {}
+            self._group = g
+        wanted = self.COLUMNS if columns is None else columns
+        missing = [c for c in wanted if c not in self._cols]
+        if missing:
+            table = self.file.read_row_group(g, columns=missing)
+            self._cols.update({c: table.column(c).combine_chunks() for c in missing})
+        k = i - int(self.starts[g])
+        return {c: _binary_view(self._cols[c], k) if c == "data" else self._cols[c][k].as_py() for c in wanted}
+
+
+def _binary_view(arr: Any, k: int) -> memoryview:
+    """Value ``k`` of a binary Arrow array as a read-only view of its buffer (no copy of the payload)."""
+    import pyarrow as pa
+
+    offsets = np.frombuffer(arr.buffers()[1], dtype=np.int64 if pa.types.is_large_binary(arr.type) else np.int32)
+    lo, hi = int(offsets[arr.offset + k]), int(offsets[arr.offset + k + 1])
+    buf = arr.buffers()[2]
+    return memoryview(buf)[lo:hi] if buf is not None else memoryview(b"")
+
+
+@dataclass
+class GraphInputs:
+    """What the graph stage and the calibration check read for one episode."""
+
+    episode: str
+    frames: Any  # pyarrow Table (align_frames)
+    frame_index: np.ndarray
+    stamp_ns: np.ndarray
+    q: np.ndarray  # (F, J), NaN rows where state.valid is false
+    state_valid: np.ndarray
+    model: Any  # kinematics.RobotModel
+    layout: Any  # kinematics.GraphLayout
+    robot_positions: np.ndarray  # (F, R, 3) base frame, NaN where the state is invalid
+    K: dict[str, np.ndarray]
+    sizes: dict[str, tuple[int, int]]
+    # T_base_cam (F, 4, 4) per camera whose mount is known; NaN rows where its pose is unknown.
+    camera_T: dict[str, np.ndarray]
+    camera_missing: dict[str, str]
+    metadata: dict[str, Any]
+    ingest_dir: Path
+    # T_base_link (F, 4, 4) of every link FK was evaluated for (nodes, camera mounts, fingers).
+    link_T: dict[str, np.ndarray]
+
+    def rows(self, camera: str, kind: str) -> np.ndarray:
+        """Ingest row per frame of stream ``<camera>.<kind>`` (-1 where unmatched or not configured)."""
+        name = f"{camera}.{kind}.row"
+        if name not in self.frames.schema.names:
+            return np.full(len(self.frame_index), -1, dtype=np.int64)
+        col = self.frames.column(name)
+        return np.asarray(col.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
+
+    def reader(self, camera: str, kind: str) -> RowReader:
+        return RowReader(self.ingest_dir / artifacts.STREAMS_DIR / f"{camera}.{kind}.parquet")
+
+
+def _intrinsics(cfg: PipelineConfig, infos: dict[str, Any], cam: str, where: Path) -> tuple[np.ndarray, tuple[int, int]]:
+    from annotator.perception.backprojection import intrinsics_matrix
+
+    info = infos.get(cam)
+    c = cfg.cameras[cam]
+    if info and (info.get("K") or info.get("k")):
+        K = intrinsics_matrix(info, f"{where}: camera '{cam}'")
+        return K, (int(info.get("width", 0)), int(info.get("height", 0)))
+    if c.intrinsics:
+        fx, fy, cx, cy = c.intrinsics
+        w = int((info or {}).get("width", 0))
+        h = int((info or {}).get("height", 0))
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), (w, h)
+    raise GeometryError(f"{where}: camera '{cam}' has no intrinsics (no CameraInfo on {c.info or 'any topic'}); "
+                        f"set [cameras.{cam}] info or intrinsics")
+
+
+def load_graph_inputs(episode: str, cfg: PipelineConfig, work: Workdir) -> GraphInputs:
+    from annotator.kinematics import RobotModel, resolve_mount
+
+    align_dir = work.require(episode, "align")
+    ingest_dir = work.require(episode, "ingest")
+    frames = artifacts.read_frames(align_dir / artifacts.FRAMES_FILE)
+    n = frames.num_rows
+    frame_index = frames.column("frame_index").to_numpy()
+    stamp_ns = frames.column("stamp_ns").to_numpy()
+    J = len(cfg.robot.joints)
+    q = np.asarray(frames.column("state").combine_chunks().flatten().to_numpy(zero_copy_only=False),
+                   dtype=np.float64).reshape(n, J) if n else np.zeros((0, J))
+    state_valid = np.asarray(frames.column("state.valid").to_numpy(zero_copy_only=False), dtype=bool)
+    state_valid &= np.isfinite(q).all(axis=1)
+    q_safe = np.where(state_valid[:, None], q, 0.0)
+
+    model = RobotModel.from_config(cfg.robot)
+    layout = model.graph_layout()
+    info_path = ingest_dir / artifacts.CAMERA_INFO_FILE
+    tf_path = ingest_dir / artifacts.TF_STATIC_FILE
+    tf_static = artifacts.read_optional_json(tf_path, [])
+    mounts: dict[str, Any] = {}
+    missing: dict[str, str] = {}
+    for cam, c in cfg.cameras.items():
+        try:
+            mounts[cam] = resolve_mount(model, tf_static, c.frame, str(tf_path))
+        except GeometryError as err:
+            if cam == cfg.graph.camera:
+                raise
+            missing[cam] = str(err)
+    fingers = [link for ee in cfg.robot.end_effectors for link in model.gripper(ee).finger_links]
+    # Every link the stage needs, for every frame, in one batched FK call.
+    links = list(dict.fromkeys([*layout.links, *(m.link for m in mounts.values()), *fingers]))
+    T_links = model.link_poses(q_safe, links) if n else np.zeros((0, len(links), 4, 4))
+    link_T = {link: T_links[:, i] for i, link in enumerate(links)}
+    robot = np.stack([link_T[link][:, :3, 3] for link in layout.links], axis=1) if n else \
+        np.zeros((0, len(layout.links), 3))
+    robot[~state_valid] = np.nan
+
+    infos = artifacts.read_optional_json(info_path, {})
+    K: dict[str, np.ndarray] = {}
+    sizes: dict[str, tuple[int, int]] = {}
+    camera_T: dict[str, np.ndarray] = {}
+    for cam in cfg.cameras:
+        try:
+            K[cam], sizes[cam] = _intrinsics(cfg, infos, cam, info_path)
+        except GeometryError as err:
+            if cam == cfg.graph.camera:
+                raise
+            missing[cam] = str(err)
+            continue
+        if cam in mounts:
+            mount = mounts[cam]
+            T = link_T[mount.link] @ mount.T_link_frame
+            if not model.is_static(mount.link):
+                T[~state_valid] = np.nan
+            camera_T[cam] = T
+    metadata = artifacts.read_optional_json(ingest_dir / artifacts.METADATA_FILE, {})
+    return GraphInputs(episode, frames, frame_index, stamp_ns, q, state_valid, model, layout, robot, K, sizes,
+                         camera_T, missing, metadata, ingest_dir, link_T)
+
+
+# ----------------------------------------------------------------------------- per-frame images
+@dataclass(frozen=True)
+class FrameImages:
+    stamp_ns: int
+    width: int
+    height: int
+    rgb: Callable[[], np.ndarray] | None
+    segmentation: Callable[[], np.ndarray] | None
+    # Decodes the depth image (None: no depth at this frame); ``depth`` calls it once, when first read.
+    depth_fn: Callable[[], np.ndarray] | None = None
+
+    @functools.cached_property
+    def depth(self) -> np.ndarray | None:
+        """(H, W) float32 metres, or None."""
+        return self.depth_fn() if self.depth_fn is not None else None
+
+
+# Depth encodings whose decoded shape is the row's (height, width): decoded only when read.
+_RAW_DEPTH = ("16uc1", "mono16", "32fc1")
+
+
+def frame_images(inp: GraphInputs, cfg: PipelineConfig, camera: str) -> Callable[[int], FrameImages]:
+    """A function frame position -> the camera's depth, colour and segmentation, each decoded when read."""
+    from annotator.perception.images import decode_depth, decode_ids, decode_rgb
+
+    cam = cfg.cameras[camera]
+    readers: dict[str, RowReader] = {}
+    rows = {k: inp.rows(camera, k) for k in ("rgb", "depth", "segmentation")}
+
+    def reader(kind: str) -> RowReader:
+        if kind not in readers:
+            readers[kind] = inp.reader(camera, kind)
+        return readers[kind]
+
+    def get(f: int) -> FrameImages:
+        depth_fn = None
+        stamp = int(inp.stamp_ns[f])
+        w, h = inp.sizes.get(camera, (0, 0))
+        if rows["depth"][f] >= 0:
+            i = int(rows["depth"][f])
+
+            def depth_fn(i: int = i) -> np.ndarray:
+                return decode_depth(reader("depth").row(i), cam.depth_scale, f"{reader('depth').path} row {i}")
+
+            head = reader("depth").row(i, ["stamp_ns", "encoding", "width", "height"])
+            stamp = int(head["stamp_ns"])
+            if str(head["encoding"]).lower() in _RAW_DEPTH:
+                h, w = int(head["height"]), int(head["width"])
+            else:  # compressed: the shape is the decoded image's
+                depth = depth_fn()
+                h, w = depth.shape
+
+                def depth_fn(depth: np.ndarray = depth) -> np.ndarray:  # type: ignore[misc]
+                    return depth
+        rgb = seg = None
+        if rows["rgb"][f] >= 0:
+            r = int(rows["rgb"][f])
+            stamp = int(reader("rgb").row(r, ["stamp_ns"])["stamp_ns"])
+
+            def rgb_fn(r: int = r) -> np.ndarray:
+                return decode_rgb(reader("rgb").row(r), f"{reader('rgb').path} row {r}")
+
+            rgb = rgb_fn
+        if rows["segmentation"][f] >= 0:
+            s = int(rows["segmentation"][f])
+
+            def seg_fn(s: int = s) -> np.ndarray:
+                return decode_ids(reader("segmentation").row(s), f"{reader('segmentation').path} row {s}")
+
+            seg = seg_fn
+        return FrameImages(stamp, w, h, rgb, seg, depth_fn)
+
+    return get
