@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 import traceback
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, cast
 
 import typer
 
@@ -201,10 +201,10 @@ def run(
 ) -> None:
     """The whole pipeline over many episodes: ingest, align, graph, cot per episode, then shard."""
     from annotator.config import load_pipeline
-    from annotator.executors import RunOptions, run_pipeline
+    from annotator.driver import Executor, RunOptions, run_pipeline
 
     cfg = load_pipeline(pipeline)
-    result = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=executor, workers=workers,
+    result = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=cast(Executor, executor), workers=workers,
                                      address=address, include_failed=not strict), cfg)
     typer.echo(result.render())
     if not result.ok:
@@ -214,7 +214,7 @@ def run(
 @app.command()
 def status(work: WorkOpt) -> None:
     """What is done, pending and failed in a work folder, with each failure's reason and log."""
-    from annotator.executors import status_report
+    from annotator.workstatus import status_report
 
     typer.echo(status_report(work).render())
 

@@ -30,6 +30,7 @@ from annotator.errors import WorkdirError
 
 STAGES = ("ingest", "align", "graph", "cot")
 DONE = "DONE.json"
+FAILED_SUFFIX = ".failed.json"  # W/status/<episode>.<stage>.failed.json
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -88,6 +89,44 @@ def atomic_dir(final: Path) -> Iterator[Path]:
         os.replace(final, old)
     os.replace(tmp, final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: Path, prefix: str = ".") -> list[Path]:
+    """Remove ``<prefix>*.tmp-<pid>`` / ``.old-<pid>`` entries of ``folder`` whose process is gone.
+
+    A killed stage (or shard build) leaves its temporary folder behind; nothing ever reads it, and it
+    can be as large as the output. Only processes of this machine can be checked: a live pid is kept.
+    """
+    removed: list[Path] = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        name = p.name
+        if not name.startswith(prefix):
+            continue
+        for marker in (".tmp-", ".old-"):
+            head, sep, tail = name.rpartition(marker)
+            if sep and head and tail.isdigit() and not _pid_alive(int(tail)):
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
+                removed.append(p)
+                break
+    return removed
+
 
 
 @dataclass(frozen=True)
@@ -164,11 +203,25 @@ class Workdir:
             self.stage_dir(episode, stage) / DONE,
             {"stage": stage, "episode": episode, "config_hash": config_hash, "input_hash": input_hash, "stats": stats},
         )
-        failed = self.status_dir / f"{episode}.{stage}.failed.json"
-        failed.unlink(missing_ok=True)
+        self.clear_failed(episode, stage)
+
+    def failed_path(self, episode: str, stage: str) -> Path:
+        """``W/status/<episode>.<stage>.failed.json``: the one-line reason of the stage's latest failure."""
+        return self.status_dir / f"{episode}.{stage}{FAILED_SUFFIX}"
 
     def mark_failed(self, episode: str, stage: str, reason: str) -> None:
-        atomic_write_json(self.status_dir / f"{episode}.{stage}.failed.json", {"reason": reason})
+        atomic_write_json(self.failed_path(episode, stage), {"reason": reason})
+
+    def clear_failed(self, episode: str, stage: str) -> None:
+        self.failed_path(episode, stage).unlink(missing_ok=True)
+
+    def log_path(self, episode: str, stage: str) -> Path:
+        """``W/logs/<episode>.<stage>.log``: what the stage printed for that episode, then its result."""
+        return self.logs_dir / f"{episode}.{stage}.log"
+
+    def write_log(self, episode: str, stage: str, text: str) -> None:
+        self.logs_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path(episode, stage).write_text(text, encoding="utf-8")
 
     def done_record(self, episode: str, stage: str) -> dict[str, Any] | None:
         path = self.stage_dir(episode, stage) / DONE

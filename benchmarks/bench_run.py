@@ -78,7 +78,7 @@ def least_work(logs: list[Path], out: Path, zstd_level: int, topics: set[str] | 
 
 def timed_run(logs: list[Path], tmp: Path, executor: str, workers: int):  # type: ignore[no-untyped-def]
     from annotator.config import load_pipeline
-    from annotator.executors import RunOptions, run_pipeline
+    from annotator.driver import RunOptions, run_pipeline
 
     work, out = tmp / f"work_{executor}_{workers}", tmp / f"shards_{executor}_{workers}"
     shutil.rmtree(work, ignore_errors=True)
@@ -128,7 +128,7 @@ def main() -> None:
             specs = [s for s in specs if s[0] != "ray"]
         ray_start = None
         if any(ex == "ray" for ex, _ in specs):  # one warm local cluster for every Ray row, timed apart
-            from annotator.executors import ray_init
+            from annotator.driver import ray_init
 
             t0 = time.perf_counter()
             ray = ray_init(None, num_cpus=max(int(w) for ex, w in specs if ex == "ray"))

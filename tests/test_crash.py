@@ -16,7 +16,7 @@ import pytest
 from _run_helpers import PIPELINE, copy_work, start_python, tree_bytes, two_episode_template, wait_for
 
 from annotator.config import load_pipeline
-from annotator.executors import RunOptions, run_pipeline
+from annotator.driver import RunOptions, run_pipeline
 from annotator.validate import validate_shards
 
 KILLED_IN_SHARD_WRITE = """
@@ -24,7 +24,7 @@ import sys, time
 from pathlib import Path
 import pyarrow.parquet as pq
 from annotator.config import load_pipeline
-from annotator.executors import RunOptions, run_pipeline
+from annotator.driver import RunOptions, run_pipeline
 
 work, out, signal_file, *logs = sys.argv[1:]
 

@@ -14,9 +14,9 @@ from conftest import pipeline_for, pipeline_text
 
 from annotator import rosmsg
 from annotator.config import PipelineConfig, load_pipeline
+from annotator.driver import RunOptions, run_pipeline
 from annotator.episodes import EpisodePlan, plan_episodes
 from annotator.errors import ConfigError, LogError, TopicError
-from annotator.executors import RunOptions, run_pipeline
 from annotator.workdir import Workdir
 
 MARKER = "/episode_start"

@@ -19,11 +19,12 @@ from _run_helpers import PIPELINE, copy_work, start_python, tree_bytes, two_epis
 from conftest import ROOT, pipeline_text
 
 from annotator.config import load_pipeline
+from annotator.driver import RunOptions, RunResult, run_pipeline
 from annotator.errors import ConfigError, MissingExtraError
-from annotator.executors import RunOptions, RunResult, run_pipeline, status_report
 from annotator.shards.builder import build_shards
 from annotator.validate import validate_shards
 from annotator.workdir import Workdir
+from annotator.workstatus import status_report
 
 
 @pytest.fixture(scope="module")
@@ -220,7 +221,7 @@ import sys, time
 from pathlib import Path
 import annotator.stages.cot as cot
 from annotator.config import load_pipeline
-from annotator.executors import RunOptions, run_pipeline
+from annotator.driver import RunOptions, run_pipeline
 
 work, out, signal_file, slow_episode, *logs = sys.argv[1:]
 real = cot.run
@@ -292,7 +293,7 @@ def _flaky(attempts: Path) -> Callable[[Path, object, Path], object]:
         import os as _os
         from pathlib import Path as _Path
 
-        from annotator.executors import process_episode
+        from annotator.driver import process_episode
 
         d = _Path(attempts)
         d.mkdir(exist_ok=True)
@@ -309,7 +310,7 @@ def _flaky(attempts: Path) -> Callable[[Path, object, Path], object]:
 def test_ray_matches_local_and_retries_only_infrastructure_failures(
     template: tuple[Path, tuple[Path, Path]], tmp_path: Path
 ) -> None:
-    from annotator.executors import EpisodeOutcome, _run_ray, ray_init
+    from annotator.driver import EpisodeOutcome, _run_ray, ray_init
 
     try:
         ray = ray_init(None, num_cpus=2)  # sets Ray's environment before importing it

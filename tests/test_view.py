@@ -598,3 +598,33 @@ def test_connect_streams_to_a_running_viewer(tmp_path: Path) -> None:
         got = read_rrd(out)
     assert temporal_rows(got["/world/graph/robot_nodes"]) == 8
     assert temporal_rows(got["/world/cameras/head/image/rgb"]) == len(ep.cameras[0].image_frames)
+
+
+def test_work_folder_depth_follows_depth_scale_and_rejects_8bit_png(tmp_path: Path) -> None:
+    """The viewer decodes depth with the graph stage's decoder: ``depth_scale`` sets the units of
+    16UC1 and 16-bit PNG alike, and an 8-bit PNG is an error, never metres (issue #12)."""
+    import cv2
+    import pyarrow.parquet as pq
+
+    from annotator import schemas
+    from annotator.perception.images import decode_depth
+    from annotator.view.workfolder import depth_images
+
+    units = np.arange(12 * 16, dtype=np.uint16).reshape(12, 16) * 37  # 0.1 mm units
+    ok16, png16 = cv2.imencode(".png", units)
+    ok8, png8 = cv2.imencode(".png", (units % 256).astype(np.uint8))
+    assert ok16 and ok8
+    payloads = [("16UC1", units.tobytes(), 32), ("png", png16.tobytes(), 0), ("png", png8.tobytes(), 0)]
+    rows = [{"stamp_ns": i, "log_time_ns": i, "frame_id": "cam", "encoding": enc, "width": 16, "height": 12,
+             "step": step, "data": data} for i, (enc, data, step) in enumerate(payloads)]
+    path = tmp_path / "cam.depth.parquet"
+    pq.write_table(pa.Table.from_pylist(rows, schema=schemas.schema("ingest_image")), path)
+
+    scale = 0.0001
+    (raw, png), meter = depth_images(path, np.array([0, 1]), scale)
+    assert meter == pytest.approx(1 / scale)
+    for arr, row in ((raw, rows[0]), (png, rows[1])):
+        np.testing.assert_array_equal(arr, units)
+        np.testing.assert_allclose(arr / meter, decode_depth(row, scale), rtol=1e-6)
+    with pytest.raises(AnnotatorError, match="8 bits"):
+        depth_images(path, np.array([2]), scale)

@@ -40,23 +40,38 @@ def _imdecode(data: bytes, flags: int, where: str) -> np.ndarray:
     return img
 
 
-def decode_depth(row: dict[str, Any], depth_scale: float, where: str = "depth") -> np.ndarray:
-    """A depth image row -> (H, W) float32 metres (0 or NaN where the sensor saw nothing)."""
+def decode_depth_units(row: dict[str, Any], depth_scale: float, where: str = "depth") -> tuple[np.ndarray, float]:
+    """A depth image row as stored -> ((H, W) array, its units per metre).
+
+    ``16UC1``/``mono16`` and 16-bit PNG: uint16 in units of ``depth_scale`` metres (units per metre
+    ``1 / depth_scale``); ``32FC1``: float32 metres (1.0). A PNG that is not 16-bit is an error (depth is
+    never 8-bit). The array may be a read-only view of ``row["data"]``. Rerun's ``DepthImage(meter=)``
+    takes the second value as is; ``decode_depth`` converts to metres.
+    """
     import cv2
 
     enc = str(row["encoding"]).lower()
-    data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
+    data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"] or 0)
+    if not depth_scale > 0:
+        raise GeometryError(f"{where}: depth_scale {depth_scale} is not positive; fix [cameras.*] depth_scale")
     if enc in ("16uc1", "mono16"):
-        return np.multiply(_raw(data, w, h, step, "<u2", 1, where, copy=False), np.float32(depth_scale),
-                           dtype=np.float32)
+        return _raw(data, w, h, step, "<u2", 1, where, copy=False), 1.0 / depth_scale
     if enc == "32fc1":
-        return _raw(data, w, h, step, "<f4", 1, where, copy=False).astype(np.float32)
-    if enc in ("png", "16uc1; png compressed", "compresseddepth") or data[:8] == b"\x89PNG\r\n\x1a\n":
+        return _raw(data, w, h, step, "<f4", 1, where, copy=False), 1.0
+    if enc in ("png", "16uc1; png compressed", "compresseddepth") or bytes(data[:8]) == b"\x89PNG\r\n\x1a\n":
         img = _imdecode(data, cv2.IMREAD_UNCHANGED, where)
         if img.dtype != np.uint16:
             raise GeometryError(f"{where}: depth PNG is {img.dtype}, expected 16-bit; never store depth in 8 bits")
-        return img.astype(np.float32) * np.float32(depth_scale)
+        return img, 1.0 / depth_scale
     raise GeometryError(f"{where}: depth encoding '{row['encoding']}' is not supported (16UC1, 32FC1, PNG)")
+
+
+def decode_depth(row: dict[str, Any], depth_scale: float, where: str = "depth") -> np.ndarray:
+    """A depth image row -> (H, W) float32 metres (0 or NaN where the sensor saw nothing)."""
+    arr, _ = decode_depth_units(row, depth_scale, where)
+    if arr.dtype == np.uint16:
+        return np.multiply(arr, np.float32(depth_scale), dtype=np.float32)
+    return arr.astype(np.float32)
 
 
 def decode_ids(row: dict[str, Any], where: str = "segmentation") -> np.ndarray:

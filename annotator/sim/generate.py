@@ -62,8 +62,9 @@ class SimOptions:
     episodes: int
     # Episode length in simulated seconds (the pick and place takes 6 s; longer episodes hold still).
     seconds: float
-    # Camera resolution (all three cameras).
+    # Camera image width in pixels (all three cameras).
     width: int
+    # Camera image height in pixels (all three cameras).
     height: int
     # Log format: mcap, rosbag2 or rosbag1.
     fmt: str

@@ -323,10 +323,13 @@ class DatasetOptions:
     image_size: tuple[int, int] = (64, 48)
     # Rows held in the shuffle buffer (0: no shuffling, shard order).
     shuffle_buffer: int = 256
+    # Seed of the shuffling (per pass and worker).
     seed: int = 0
     # Repeat forever (re-shuffled each pass) or stop after one pass.
     loop: bool = True
+    # Instruction tokens kept per sample.
     max_prompt_tokens: int = 48
+    # CoT tokens kept per sample (longer texts are cut).
     max_cot_tokens: int = 160
 
 

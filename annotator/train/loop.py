@@ -24,27 +24,41 @@ CHECKPOINT_FORMAT = "graphcot-annotator.train/1"
 
 @dataclass(frozen=True)
 class TrainOptions:
+    # The shard folder to train on (the --out of `annotate shard`).
     shards: Path
+    # Where the checkpoint and the training log are written.
     out: Path
+    # Optimiser steps.
     steps: int = 300
+    # Samples per step.
     batch_size: int = 16
     # CoT supervision dropout probability p (d ~ Bernoulli(p) per sample).
     cot_dropout: float = 0.5
     # DataLoader worker processes (row groups are split between them).
     workers: int = 0
+    # Seed of the initial weights, the shuffling, the CoT dropout and the flow-matching noise.
     seed: int = 0
+    # AdamW learning rate.
     lr: float = 1e-3
+    # Weight of the CoT (next-token) loss.
     lambda_cot: float = 1.0
+    # Weight of the action (flow-matching) loss.
     lambda_action: float = 1.0
     # tau ~ Beta(alpha, beta); tau = 0 is pure noise, tau = 1 the action (the paper's convention).
     beta_alpha: float = 1.0
+    # The Beta distribution's beta (see beta_alpha).
     beta_beta: float = 1.5
-    # Model width, input image size (width, height) and the image stem's stride (tokens = w/patch x h/patch).
+    # Model width.
     d_model: int = 64
+    # Input image size (width, height) the shard images are resized to.
     image_size: tuple[int, int] = (64, 48)
+    # The image stem's stride in pixels (tokens = w/patch x h/patch).
     patch: int = 16
+    # CoT tokens kept per sample (longer texts are cut).
     max_cot_tokens: int = 160
+    # Rows held in the dataset's shuffle buffer.
     shuffle_buffer: int = 256
+    # Which episodes: "train", "validation" (meta/split.json) or "all".
     split: str = "train"
     # torch intra-op threads while training (restored afterwards): this model is so small that one
     # thread is fastest, and on a loaded machine more threads make each step several times slower.

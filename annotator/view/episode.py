@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from annotator.config import CotConfig
+
 MEDIA_TYPES = {"jpeg": "image/jpeg", "jpg": "image/jpeg", "png": "image/png"}
 
 
@@ -116,7 +118,7 @@ class EpisodeView:
     cot: CotView | None = None
     # The alignment report (JSON text) and the CoT Δt in frames.
     align_report: str = ""
-    delta_t: int = 30
+    delta_t: int = CotConfig.delta_t
     urdf: Path | None = None
     end_effectors: tuple[str, ...] = ()
     # Simulator ground truth of the object poses, when the log has it.
@@ -158,24 +160,3 @@ def parse_record(text: str | None) -> dict[str, Any]:
     except json.JSONDecodeError:
         return {}
     return rec if isinstance(rec, dict) else {}
-
-
-def decode_depth(encoding: str, width: int, height: int, step: int, data: bytes) -> tuple[np.ndarray, float]:
-    """A logged depth image -> (array, units per metre). 16UC1/mono16 raw, 32FC1 raw, or PNG bytes."""
-    enc = encoding.lower()
-    if enc in ("16uc1", "mono16"):
-        row = step // 2 if step else width
-        arr = np.frombuffer(data, dtype=np.uint16, count=row * height).reshape(height, row)[:, :width]
-        return arr, 1000.0
-    if enc == "32fc1":
-        row = step // 4 if step else width
-        arr32 = np.frombuffer(data, dtype=np.float32, count=row * height).reshape(height, row)[:, :width]
-        return arr32, 1.0
-    if enc.startswith("png") or data[:8] == b"\x89PNG\r\n\x1a\n":
-        import cv2
-
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise ValueError("not a decodable PNG")
-        return img, 1000.0 if img.dtype == np.uint16 else 1.0
-    raise ValueError(f"unsupported depth encoding '{encoding}'")

@@ -12,7 +12,9 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from annotator.config import CotConfig
 from annotator.errors import WorkdirError
+from annotator.perception.images import decode_depth_units
 from annotator.shards import columns as C
 from annotator.view.episode import (
     MEDIA_TYPES,
@@ -21,7 +23,6 @@ from annotator.view.episode import (
     EpisodeView,
     GraphFrame,
     GraphView,
-    decode_depth,
     list_column,
     parse_record,
     pose_matrix,
@@ -88,7 +89,7 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
             for i, v in enumerate(t.column(ext_col).to_pylist()):
                 if v is not None:
                     T[i] = pose_matrix(v)
-        depth_frames, depth, meter = None, [], 1000.0
+        depth_frames, depth, meter = None, [], 1000.0  # shard depth is uint16 millimetres
         dcol, dinfo = cols.get("depth"), cam.get("depth")
         if name == graph_camera and dcol and dinfo and dcol in t.schema.names:
             h, w = (list(dinfo.get("shape") or []) + [cam["height"], cam["width"]])[:2]
@@ -96,8 +97,9 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
             for i, v in enumerate(t.column(dcol).to_pylist()):
                 if v is None:
                     continue
-                enc = "png" if dinfo.get("encoding") == "png" else "16UC1"
-                arr, meter = decode_depth(enc, int(w), int(h), 0, v)
+                enc = "png" if dinfo.get("encoding") == C.DEPTH_PNG else "16UC1"
+                row = {"encoding": enc, "width": int(w), "height": int(h), "step": 0, "data": v}
+                arr, meter = decode_depth_units(row, 0.001, f"{shard_file} {dcol} row {i}")
                 depth.append(arr)
                 frames.append(i)
             depth_frames = np.asarray(frames, dtype=np.int64)
@@ -165,7 +167,7 @@ def load_shard_episode(shards: Path, episode: str | None) -> EpisodeView:
         cameras=tuple(cameras),
         graph=GraphView(frames=np.arange(n, dtype=np.int64), graphs=tuple(graphs)),
         cot=cot,
-        delta_t=int(config.get("cot", {}).get("delta_t", 30)),
+        delta_t=int(config.get("cot", {}).get("delta_t", CotConfig.delta_t)),
         urdf=urdf if urdf.is_file() else None,
         end_effectors=tuple(robot.get("end_effectors") or ()),
         graph_camera=graph_camera,

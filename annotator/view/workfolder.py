@@ -27,7 +27,6 @@ from annotator.view.episode import (
     GraphView,
     JointSeries,
     TruthObjects,
-    decode_depth,
     list_column,
     parse_record,
     pose_matrix,
@@ -65,17 +64,16 @@ def _images(path: Path, rows: np.ndarray) -> tuple[tuple[bytes, ...], tuple[str,
     return data, media
 
 
-def _depths(path: Path, rows: np.ndarray) -> tuple[tuple[np.ndarray, ...], float]:
+def depth_images(path: Path, rows: np.ndarray, depth_scale: float) -> tuple[tuple[np.ndarray, ...], float]:
+    """The depth images at ingest rows ``rows`` as stored, and their units per metre (rr.DepthImage's
+    ``meter``), through the graph stage's decoder (``perception.images.decode_depth_units``)."""
+    from annotator.perception.images import decode_depth_units
+
     t = _read(path, ["data", "encoding", "width", "height", "step"]).take(pa.array(rows, type=pa.int64()))
     out: list[np.ndarray] = []
-    meter = 1000.0
-    for d, enc, w, h, s in zip(
-        *(t.column(c).to_pylist() for c in ("data", "encoding", "width", "height", "step")), strict=True
-    ):
-        try:
-            arr, meter = decode_depth(enc, w, h, s, d)
-        except ValueError as err:
-            raise WorkdirError(f"{path}: depth image: {err}; check [cameras.*] depth") from err
+    meter = 1.0 / depth_scale
+    for i, row in enumerate(t.to_pylist()):
+        arr, meter = decode_depth_units(row, depth_scale, f"{path} row {int(rows[i])}")
         out.append(arr)
     return tuple(out), meter
 
@@ -313,15 +311,13 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         images, media = _images(rgb_path, rgb_rows[have])
         depth_frames: np.ndarray | None = None
         depth: tuple[np.ndarray, ...] = ()
-        meter = 1000.0
+        meter = 1.0 / ccfg.depth_scale
         drows = rows.get(f"{cam}.depth")
         dpath = streams / f"{cam}.depth.parquet"
         if cam == cfg.graph.camera and ccfg.depth and drows is not None and dpath.is_file():
             dhave = np.nonzero(drows >= 0)[0]
-            depth, meter = _depths(dpath, drows[dhave])
+            depth, meter = depth_images(dpath, drows[dhave], ccfg.depth_scale)
             depth_frames = dhave
-            if meter == 1000.0 and ccfg.depth_scale > 0:
-                meter = 1.0 / ccfg.depth_scale
         cameras.append(
             CameraView(
                 name=cam,

@@ -1,4 +1,4 @@
-"""`annotate run` and `annotate status`: the whole pipeline over many episodes.
+"""The pipeline driver (`annotate run`): the whole pipeline over many episodes.
 
 The unit of work and of resume is the episode. ``process_episode`` runs ingest -> align -> graph -> cot
 for one log, skipping every stage whose completion marker is current; the executors only decide where
@@ -30,20 +30,20 @@ import dataclasses
 import io
 import multiprocessing as mp
 import os
-import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from annotator.config import PipelineConfig
 from annotator.episodes import EpisodePlan, episode_id, plan_episodes
 from annotator.errors import AnnotatorError, ConfigError
-from annotator.workdir import STAGES, Workdir, read_json
+from annotator.workdir import STAGES, Workdir, remove_stale_temporaries
 
-EXECUTORS = ("local", "ray")
+Executor = Literal["local", "ray"]
+EXECUTORS: tuple[Executor, ...] = get_args(Executor)
 # Seconds between looks at the work folder for the progress bar.
 POLL_S = 0.5
 # Ray: the object store of a local cluster (it holds only configs and small outcomes).
@@ -52,11 +52,16 @@ RAY_OBJECT_STORE_BYTES = 200 * 1024 * 1024
 
 @dataclass(frozen=True)
 class RunOptions:
+    """What ``annotate run`` was asked to do; checked when made (like ``view.ViewOptions``)."""
+
+    # The logs: MCAP files, ROS 1 bags or ROS 2 bag folders (each one or more episodes, [episodes]).
     logs: tuple[Path, ...]
+    # The work folder (shared storage for a multi-node Ray cluster).
     work: Path
+    # The shard folder to write.
     out: Path
     # "local" (process pool) or "ray".
-    executor: str = "local"
+    executor: Executor = "local"
     # Episodes processed at once.
     workers: int = 2
     # Ray cluster address; None starts a local cluster on 127.0.0.1.
@@ -65,6 +70,14 @@ class RunOptions:
     include_failed: bool = True
     # Ray: retries of a task whose worker died.
     max_retries: int = 2
+
+    def __post_init__(self) -> None:
+        if self.executor not in EXECUTORS:
+            raise ConfigError(f"--executor: expected one of {', '.join(EXECUTORS)}, got '{self.executor}'")
+        if self.workers < 1:
+            raise ConfigError(f"--workers: must be at least 1, got {self.workers}")
+        if self.max_retries < 0:
+            raise ConfigError(f"max_retries: must be at least 0, got {self.max_retries}")
 
 
 @dataclass(frozen=True)
@@ -127,48 +140,6 @@ def _plan(unit: EpisodePlan | Path) -> EpisodePlan:
     return unit if isinstance(unit, EpisodePlan) else EpisodePlan(Path(unit), episode_id(Path(unit)))
 
 
-def _write_log(work: Workdir, episode: str, stage: str, text: str) -> None:
-    work.logs_dir.mkdir(parents=True, exist_ok=True)
-    (work.logs_dir / f"{episode}.{stage}.log").write_text(text, encoding="utf-8")
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def remove_stale_temporaries(folder: Path, prefix: str = ".") -> list[Path]:
-    """Remove ``<prefix>*.tmp-<pid>`` / ``.old-<pid>`` entries of ``folder`` whose process is gone.
-
-    A killed stage (or shard build) leaves its temporary folder behind; nothing ever reads it, and it
-    can be as large as the output. Only processes of this machine can be checked: a live pid is kept.
-    """
-    removed: list[Path] = []
-    if not folder.is_dir():
-        return removed
-    for p in folder.iterdir():
-        name = p.name
-        if not name.startswith(prefix):
-            continue
-        for marker in (".tmp-", ".old-"):
-            head, sep, tail = name.rpartition(marker)
-            if sep and head and tail.isdigit() and not _pid_alive(int(tail)):
-                if p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p, ignore_errors=True)
-                else:
-                    p.unlink(missing_ok=True)
-                removed.append(p)
-                break
-    return removed
-
-
 @contextlib.contextmanager
 def _captured() -> Iterator[io.StringIO]:
     """What a stage prints goes to its log, not to the terminal of the run."""
@@ -198,7 +169,7 @@ def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Pa
         secs["ingest"] = round(time.perf_counter() - t0, 3)
         # ingest reports `skipped` when the episode's marker was already current
         stages["ingest"] = "skipped" if results and all(st.get("skipped") for _, st in results) else "done"
-        _write_log(work, episode, "ingest", f"{buf.getvalue()}{log}: {stages['ingest']}: {results}\n")
+        work.write_log(episode, "ingest", f"{buf.getvalue()}{log}: {stages['ingest']}: {results}\n")
         for ep, _stats in results:
             for stage in EPISODE_STAGES:
                 t_stage = time.perf_counter()
@@ -207,7 +178,7 @@ def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Pa
                 secs[stage] = round(time.perf_counter() - t_stage, 3)
                 stages[stage] = "skipped" if res.skipped else "done"
                 state = "skipped (current)" if res.skipped else "done"
-                _write_log(work, ep, stage, f"{buf.getvalue()}{state}: {res.stats}\n")
+                work.write_log(ep, stage, f"{buf.getvalue()}{state}: {res.stats}\n")
     except AnnotatorError as err:
         return _failed(
             work, log, episode, stage, stages, str(err), f"{buf.getvalue()}error: {err}\n", t0, secs
@@ -215,7 +186,7 @@ def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Pa
     except Exception as err:  # a bug: keep the traceback in the log, the one line in the status
         reason = " ".join(
             f"internal error in stage {stage}: {type(err).__name__}: {err} "
-            f"(see {work.logs_dir / f'{episode}.{stage}.log'})".split()
+            f"(see {work.log_path(episode, stage)})".split()
         )
         return _failed(
             work, log, episode, stage, stages, reason, buf.getvalue() + traceback.format_exc(), t0, secs
@@ -236,9 +207,9 @@ def _failed(
 ) -> EpisodeOutcome:
     stages[stage] = "failed"
     work.mark_failed(episode, stage, reason)
-    _write_log(work, episode, stage, text)
+    work.write_log(episode, stage, text)
     for later in STAGES[STAGES.index(stage) + 1 :]:  # an older failure further on is moot now: pending
-        (work.status_dir / f"{episode}.{later}.failed.json").unlink(missing_ok=True)
+        work.clear_failed(episode, later)
     return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0, secs)
 
 
@@ -277,7 +248,7 @@ class _Progress:
             return
         seen = []
         for ep, s in self.pending:
-            p = self.work.logs_dir / f"{ep}.{s}.log"
+            p = self.work.log_path(ep, s)
             try:
                 if p.stat().st_mtime >= self.since:
                     seen.append((ep, s))
@@ -418,12 +389,6 @@ def _ray_is_initialized() -> bool:
 
 def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
     """Run every log through the episode stages on the chosen executor, then shard."""
-    if opts.executor not in EXECUTORS:
-        raise ConfigError(f"--executor: expected one of {', '.join(EXECUTORS)}, got '{opts.executor}'")
-    if opts.workers < 1:
-        raise ConfigError(f"--workers: must be at least 1, got {opts.workers}")
-    if opts.max_retries < 0:
-        raise ConfigError(f"max_retries: must be at least 0, got {opts.max_retries}")
     if not opts.logs:
         raise ConfigError("annotate run: no logs given; pass MCAP files, ROS 1 bags or ROS 2 bag folders")
     t0 = time.perf_counter()
@@ -534,77 +499,3 @@ class _ShardFeed:
         self.thread.shutdown(wait=True, cancel_futures=True)
         if self.builder is not None:
             self.builder.abort()
-
-
-# ----------------------------------------------------------------------------------- status
-
-
-@dataclass(frozen=True)
-class StatusReport:
-    work: Path
-    # episode -> stage -> "done" | "stale" | "failed" | "pending"
-    table: dict[str, dict[str, str]]
-    failures: dict[tuple[str, str], str]
-
-    def counts(self) -> dict[str, dict[str, int]]:
-        """stage -> {"done": n, "stale": n, "failed": n, "pending": n}."""
-        out = {s: {"done": 0, "stale": 0, "failed": 0, "pending": 0} for s in STAGES}
-        for row in self.table.values():
-            for s in STAGES:
-                out[s][row.get(s, "pending")] += 1
-        return out
-
-    def render(self) -> str:
-        lines = [f"work folder {self.work}: {len(self.table)} episodes"]
-        width = max([len("episode"), *(len(e) for e in self.table)])
-        lines.append(f"  {'episode':{width}s}  " + " ".join(f"{s:8s}" for s in STAGES))
-        for ep, row in sorted(self.table.items()):
-            lines.append(f"  {ep:{width}s}  " + " ".join(f"{row.get(s, 'pending'):8s}" for s in STAGES))
-        for s, c in self.counts().items():
-            lines.append(f"  {s:7s} " + "  ".join(f"{k} {v}" for k, v in c.items()))
-        for (ep, stage), reason in sorted(self.failures.items()):
-            lines.append(
-                f"  FAILED {ep} [{stage}]: {reason} (log: {self.work / 'logs' / f'{ep}.{stage}.log'})"
-            )
-        return "\n".join(lines)
-
-
-def _episode_names(work: Workdir) -> Iterable[str]:
-    names = set()
-    if work.episodes_dir.is_dir():
-        names |= {p.name for p in work.episodes_dir.iterdir() if p.is_dir() and not p.name.startswith(".")}
-    if work.status_dir.is_dir():
-        names |= {p.name.rsplit(".", 3)[0] for p in work.status_dir.glob("*.failed.json")}
-    return sorted(names)
-
-
-def status_report(work_root: Path) -> StatusReport:
-    """What is done, stale (done with another config or input), failed or pending, per episode."""
-    from annotator.stages.ingest import CONFIG_SECTIONS as INGEST_SECTIONS
-    from annotator.stages.runner import EPISODE_STAGES, stage_hashes
-
-    work = Workdir(work_root)
-    cfg = work.load_pipeline()
-    table: dict[str, dict[str, str]] = {}
-    failures: dict[tuple[str, str], str] = {}
-    for ep in _episode_names(work):
-        row: dict[str, str] = {}
-        for stage in STAGES:
-            failed = work.status_dir / f"{ep}.{stage}.failed.json"
-            rec = work.done_record(ep, stage)
-            if failed.is_file():
-                row[stage] = "failed"
-                failures[(ep, stage)] = str(read_json(failed).get("reason", "?"))
-            elif rec is None:
-                row[stage] = "pending"
-            elif stage in EPISODE_STAGES:
-                try:
-                    ch, ih = stage_hashes(stage, ep, cfg, work)
-                    row[stage] = "done" if work.is_current(ep, stage, ch, ih) else "stale"
-                except AnnotatorError:
-                    row[stage] = "stale"
-            else:  # ingest: the log is not at hand here; the config part of its marker is checked
-                current = rec.get("config_hash") == cfg.section_hash(*INGEST_SECTIONS)
-                row[stage] = "done" if current else "stale"
-        table[ep] = row
-    return StatusReport(Path(work_root), table, failures)
