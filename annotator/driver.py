@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from annotator.config import PipelineConfig
-from annotator.episodes import EpisodePlan, episode_id, plan_episodes
+from annotator.episode_plan import EpisodePlan, episode_id, plan_episodes
 from annotator.errors import AnnotatorError, ConfigError
 from annotator.workdir import STAGES, Workdir, remove_stale_temporaries
 

@@ -44,7 +44,7 @@ def best(fn: Callable[[], T], repeat: int) -> tuple[float, T]:
 def bench_episode(work: Workdir, cfg: PipelineConfig, episode: str, repeat: int) -> dict[str, float]:
     import pyarrow.parquet as pq
 
-    from annotator.cot.episode import analyse, build_record, template_language
+    from annotator.cot.build import analyse, build_record, template_language
     from annotator.cot.inputs import load_inputs
     from annotator.cot.render import render_text
     from annotator.cot.template import Phraser

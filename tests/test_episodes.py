@@ -15,7 +15,7 @@ from conftest import pipeline_for, pipeline_text
 from annotator import rosmsg
 from annotator.config import PipelineConfig, load_pipeline
 from annotator.driver import RunOptions, run_pipeline
-from annotator.episodes import EpisodePlan, plan_episodes
+from annotator.episode_plan import EpisodePlan, plan_episodes
 from annotator.errors import ConfigError, LogError, TopicError
 from annotator.workdir import Workdir
 

@@ -13,11 +13,12 @@ import pytest
 
 from annotator import rosmsg
 from annotator.config import load_pipeline
-from annotator.episodes import episode_id
+from annotator.episode_plan import episode_id
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.geometry import quat_xyzw_to_matrix
+from annotator.ingest_streams import compressed_encoding, jpeg_size, png_size
 from annotator.sim.writers import open_log_writer
-from annotator.stages.ingest import compressed_encoding, ingest_logs, jpeg_size, png_size
+from annotator.stages.ingest import ingest_logs
 from annotator.workdir import Workdir
 
 ROOT = Path(__file__).resolve().parent.parent

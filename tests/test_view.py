@@ -20,7 +20,7 @@ import pytest
 
 from annotator.errors import AnnotatorError
 from annotator.view import ViewError, ViewOptions, open_recording, view_episode
-from annotator.view.episode import (
+from annotator.view.model import (
     AlignSeries,
     CameraView,
     CotView,
@@ -29,7 +29,8 @@ from annotator.view.episode import (
     GraphView,
     JointSeries,
 )
-from annotator.view.record import CLOCK_TIMELINE, FRAME_TIMELINE, record_episode
+from annotator.view.record import record_episode
+from annotator.view.timelines import CLOCK_TIMELINE, FRAME_TIMELINE
 
 ROOT = Path(__file__).resolve().parent.parent
 WX200 = (ROOT.parent / "shared" / "realdata" / "robots" / "interbotix_xsarm" / "wx200.urdf").resolve()

@@ -23,7 +23,7 @@ Box = tuple[float, float, float, float]
 
 
 @dataclass(frozen=True)
-class Detection:
+class GraphDetection:
     label: str
     score: float
     # xyxy pixels in the graph camera's image, None when the table has none.
@@ -35,13 +35,13 @@ class Detection:
 @dataclass(frozen=True)
 class FrameView:
     frame_index: int
-    detections: tuple[Detection, ...]
+    detections: tuple[GraphDetection, ...]
     # End-effector positions in the base frame, one per arm (None if the node is invalid).
     end_effectors: tuple[Vec3 | None, ...]
 
-    def best(self, label: str) -> Detection | None:
+    def best(self, label: str) -> GraphDetection | None:
         """The highest-scoring detection with ``label`` (the first one on a tie)."""
-        found: Detection | None = None
+        found: GraphDetection | None = None
         for d in self.detections:
             if d.label == label and (found is None or d.score > found.score):
                 found = d
@@ -66,7 +66,7 @@ class Arm:
 
 
 @dataclass(frozen=True)
-class EpisodeInputs:
+class CotInputs:
     episode: str
     frames: tuple[FrameView, ...]
     # (n_frames, J) float64 joint state in [robot] joints order; NaN where the frame table has none.
@@ -130,7 +130,7 @@ def _column(table: Any, name: str, path: Path) -> list[Any]:
     return list(table.column(name).to_pylist())
 
 
-def load_inputs(episode: str, graph_path: Path, frames_path: Path, cfg: PipelineConfig) -> EpisodeInputs:
+def load_inputs(episode: str, graph_path: Path, frames_path: Path, cfg: PipelineConfig) -> CotInputs:
     """Read graph/graph.parquet and align/frames.parquet into typed views (one per graph row)."""
     import pyarrow.parquet as pq
 
@@ -172,7 +172,7 @@ def load_inputs(episode: str, graph_path: Path, frames_path: Path, cfg: Pipeline
                 continue  # not an object of the task (e.g. a gripper link)
             ok = bool(d.get("valid", True))
             detections.append(
-                Detection(
+                GraphDetection(
                     label=str(d["label"]),
                     score=float(d.get("score") or 0.0),
                     bbox=_vec(d.get("bbox"), 4),  # type: ignore[arg-type]
@@ -198,4 +198,4 @@ def load_inputs(episode: str, graph_path: Path, frames_path: Path, cfg: Pipeline
                 f"rerun 'annotate align --force'"
             )
         state[i] = np.asarray(s, dtype=np.float64)
-    return EpisodeInputs(episode, tuple(views), state, tuple(cfg.robot.joints), arms)
+    return CotInputs(episode, tuple(views), state, tuple(cfg.robot.joints), arms)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from annotator.config import CotConfig
-from annotator.cot.inputs import EpisodeInputs, FrameView, Vec3
+from annotator.cot.inputs import CotInputs, FrameView, Vec3
 
 # How many of the latest valid detections before a closing are averaged (median) for an object's position.
 _POSITION_SAMPLES = 5
@@ -66,7 +66,7 @@ class PlanStep:
     fallback: bool
 
 
-def judge_feasibility(inputs: EpisodeInputs, cot: CotConfig) -> Feasibility:
+def judge_feasibility(inputs: CotInputs, cot: CotConfig) -> Feasibility:
     k = min(cot.feasibility_frames, inputs.n_frames)
     counts = []
     present: list[str] = []
@@ -118,18 +118,18 @@ def _median_position(frames: Iterable[FrameView], label: str) -> Vec3 | None:
     return (float(m[0]), float(m[1]), float(m[2]))
 
 
-def object_position_before(inputs: EpisodeInputs, label: str, frame: int) -> Vec3 | None:
+def object_position_before(inputs: CotInputs, label: str, frame: int) -> Vec3 | None:
     """Median of the latest valid 3D detections of ``label`` at or before ``frame``."""
     return _median_position(reversed(inputs.frames[: frame + 1]), label)
 
 
-def _graspable(inputs: EpisodeInputs, until: int, cot: CotConfig) -> list[str]:
+def _graspable(inputs: CotInputs, until: int, cot: CotConfig) -> list[str]:
     """Labels detected up to ``until``, without the destination (nothing grasps the plate)."""
     seen = dict.fromkeys(d.label for f in inputs.frames[: until + 1] for d in f.detections)
     return [label for label in seen if label != cot.destination]
 
 
-def grasp_events(inputs: EpisodeInputs, cot: CotConfig) -> list[GraspEvent]:
+def grasp_events(inputs: CotInputs, cot: CotConfig) -> list[GraspEvent]:
     """Every gripper closing in the episode with the nearest object to its end effector."""
     events = []
     for k, arm in enumerate(inputs.arms):
@@ -150,7 +150,7 @@ def grasp_events(inputs: EpisodeInputs, cot: CotConfig) -> list[GraspEvent]:
     return sorted(events, key=lambda e: (e.close_frame, e.arm))
 
 
-def _ee_near(inputs: EpisodeInputs, arm: int, frame: int) -> Vec3 | None:
+def _ee_near(inputs: CotInputs, arm: int, frame: int) -> Vec3 | None:
     """The arm's end effector at ``frame`` (or the nearest earlier frame where it is valid)."""
     for f in reversed(inputs.frames[: frame + 1]):
         p = f.end_effectors[arm]
@@ -159,12 +159,12 @@ def _ee_near(inputs: EpisodeInputs, arm: int, frame: int) -> Vec3 | None:
     return None
 
 
-def _start_position(inputs: EpisodeInputs, label: str) -> Vec3 | None:
+def _start_position(inputs: CotInputs, label: str) -> Vec3 | None:
     """Median of the first valid 3D detections of ``label`` in the episode."""
     return _median_position(inputs.frames, label)
 
 
-def side_arm(inputs: EpisodeInputs, label: str) -> str:
+def side_arm(inputs: CotInputs, label: str) -> str:
     """The arm on the object's side: y > 0 (REP-103 left) -> the arm whose end effector starts leftmost."""
     ys = []
     for k in range(len(inputs.arms)):
@@ -176,7 +176,7 @@ def side_arm(inputs: EpisodeInputs, label: str) -> str:
     return inputs.arms[order[-1] if left else order[0]].name
 
 
-def build_plan(inputs: EpisodeInputs, feas: Feasibility, events: list[GraspEvent], destination: str) -> list[PlanStep]:
+def build_plan(inputs: CotInputs, feas: Feasibility, events: list[GraspEvent], destination: str) -> list[PlanStep]:
     """The ordered subtasks for the present targets (empty when none is present)."""
     del destination  # the destination is rendered, not planned per step
     steps: list[tuple[tuple[float, int, int], PlanStep]] = []

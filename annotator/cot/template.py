@@ -58,7 +58,7 @@ def join(items: Sequence[str]) -> str:
     return ", ".join(items[:-1]) + " and " + items[-1]
 
 
-def side_of(y: float) -> str:
+def side_phrase(y: float) -> str:
     if y > _MIDDLE_M:
         return "on the left"
     if y < -_MIDDLE_M:
@@ -79,7 +79,7 @@ def scene_text(frame: FrameView, ph: Phraser) -> str:
         d = frame.best(label)
         if d is None or d.point_base is None:
             continue
-        where = side_of(d.point_base[1])
+        where = side_phrase(d.point_base[1])
         s = ph.choose(f"scene.{label}", ("The {l} {b} {w}.", "{W}, there {b} {al}.", "{Al} {b} {w}."))
         sentences.append(s.format(l=label, b=be(label), w=where, W=where[0].upper() + where[1:],
                                   al=a(label), Al=a(label)[0].upper() + a(label)[1:]))

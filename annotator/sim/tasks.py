@@ -125,7 +125,7 @@ class Placement:
     yaw: float
 
 
-def side_of(y: float) -> str:
+def arm_side(y: float) -> str:
     """The arm on an object's side (REP-103: +y is left)."""
     return "left" if y > 0 else "right"
 
@@ -185,7 +185,7 @@ def sample_layout(task: TaskSpec, variant: int, rng: np.random.Generator) -> lis
             a = rng.uniform(-math.pi, math.pi)
             x, y = x0 + r * math.cos(a), y0 + r * math.sin(a)
             yaw = yaw0 + float(rng.uniform(-MAX_YAW_RAD, MAX_YAW_RAD) * scale)
-            if spec.label in task.targets and side_of(y) != side_of(y0):
+            if spec.label in task.targets and arm_side(y) != arm_side(y0):
                 ok = False
                 break
             quad = _corners(x, y, spec.size[0], spec.size[1], yaw)

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from annotator.sim.scene import ARM_JOINTS, ARMS, Scene
-from annotator.sim.tasks import Placement, TaskSpec, side_of
+from annotator.sim.tasks import Placement, TaskSpec, arm_side
 
 # Finger opening (metres per finger) when open.
 OPEN = 0.04
@@ -96,7 +96,7 @@ def make_plan(task: TaskSpec, layout: list[Placement]) -> Plan:
     dest = place[task.destination.label]
     dest_top = dest.xyz[2] + task.destination.size[2] / 2
     present_targets = [t for t in task.targets if t in place]
-    assignments = {t: side_of(place[t].xyz[1]) for t in present_targets}
+    assignments = {t: arm_side(place[t].xyz[1]) for t in present_targets}
     wps: dict[str, list[Waypoint]] = {}
     events: list[GraspEvent] = []
     for arm in ARMS:

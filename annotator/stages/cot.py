@@ -24,7 +24,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     import pyarrow.parquet as pq
 
     from annotator import schemas
-    from annotator.cot.episode import analyse, build_record, template_language
+    from annotator.cot.build import analyse, build_record, template_language
     from annotator.cot.inputs import load_inputs
     from annotator.cot.render import render_text
     from annotator.cot.template import Phraser
@@ -79,7 +79,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
 def _vlm(episode: str, cfg: PipelineConfig, work: Workdir, frames_path: Path, template: list[Any],
          feedback_needed: bool) -> tuple[list[Any], dict[str, Any]]:
     """Ask the VLM for the keyframes' scene descriptions (and the feedback once); template fallback."""
-    from annotator.cot.episode import vlm_keyframes, vlm_languages
+    from annotator.cot.build import vlm_keyframes, vlm_languages
     from annotator.cot.vlm import VlmClient, VlmRequest
 
     oc = cfg.cot.openai

@@ -20,7 +20,7 @@ from annotator.errors import AnnotatorError, WorkdirError
 if TYPE_CHECKING:
     import rerun as rr
 
-    from annotator.view.episode import EpisodeView
+    from annotator.view.model import EpisodeView
 
 APPLICATION_ID = "graphcot-annotator"
 _MEMORY = re.compile(r"^\d+(\.\d+)?\s*(B|KB|MB|GB|TB|KiB|MiB|GiB|TiB|%)$", re.IGNORECASE)

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from annotator.view.episode import EpisodeView
+from annotator.view.model import EpisodeView
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
@@ -33,7 +33,7 @@ def blueprint(ep: EpisodeView) -> rrb.Blueprint:
     alignment plots and the CoT / alignment-report documents on the right."""
     import rerun.blueprint as rrb
 
-    from annotator.view.record import CLOCK_TIMELINE
+    from annotator.view.timelines import CLOCK_TIMELINE
 
     cams = [c.name for c in ep.cameras]
     graph_cam = ep.graph_camera if ep.graph_camera in cams else (cams[0] if cams else "")

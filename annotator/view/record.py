@@ -23,54 +23,30 @@ from __future__ import annotations
 
 import json
 import warnings
-from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from annotator.view.episode import CameraView, EpisodeView, GraphFrame
+from annotator.view.model import CameraView, EpisodeView, GraphFrame
 
 if TYPE_CHECKING:
     import rerun as rr
 
-FRAME_TIMELINE = "frame_index"
-CLOCK_TIMELINE = "stamp"
-
-ROBOT_COLOR = (255, 140, 0)  # joint and end-effector nodes
-OBJECT_COLOR = (40, 180, 90)  # object nodes
-INVALID_COLOR = (230, 30, 30)  # invalid nodes / detections, flagged frames
-KINEMATIC_EDGE_COLOR = (255, 190, 90)
-OBJECT_EDGE_COLOR = (120, 200, 255)
-IMAGINED_COLOR = (220, 60, 220)  # the CoT's imagined future
-ACTUAL_FUTURE_COLOR = (40, 180, 90)
-STATE_COLOR = (60, 120, 220)
-TRUTH_COLOR = (200, 200, 200)  # simulator ground truth
-COMMAND_COLOR = (255, 140, 0)
-
-
-def time_columns(ep: EpisodeView, frames: np.ndarray) -> list[rr.TimeColumn]:
-    """Both timelines for the given frame positions."""
-    import rerun as rr
-
-    frames = np.asarray(frames, dtype=np.int64)
-    return [
-        rr.TimeColumn(FRAME_TIMELINE, sequence=ep.frame_index[frames]),
-        rr.TimeColumn(CLOCK_TIMELINE, timestamp=ep.stamp_ns[frames].astype("datetime64[ns]")),
-    ]
-
-
-def clock_column(stamp_ns: np.ndarray) -> rr.TimeColumn:
-    import rerun as rr
-
-    return rr.TimeColumn(
-        CLOCK_TIMELINE, timestamp=np.asarray(stamp_ns, dtype=np.int64).astype("datetime64[ns]")
-    )
-
-
-def set_frame_time(rec: rr.RecordingStream, ep: EpisodeView, frame: int) -> None:
-    rec.set_time(FRAME_TIMELINE, sequence=int(ep.frame_index[frame]))
-    rec.set_time(CLOCK_TIMELINE, timestamp=np.datetime64(int(ep.stamp_ns[frame]), "ns"))
-
+from annotator.view.future import log_future
+from annotator.view.series import log_alignment_series, log_joint_series
+from annotator.view.timelines import (
+    INVALID_COLOR,
+    KINEMATIC_EDGE_COLOR,
+    OBJECT_COLOR,
+    OBJECT_EDGE_COLOR,
+    ROBOT_COLOR,
+    TRUTH_COLOR,
+    PointPart,
+    point_part,
+    points_columns,
+    set_frame_time,
+    time_columns,
+)
 
 # ----------------------------------------------------------------------------------- scene
 
@@ -212,36 +188,6 @@ def split_nodes(graph: GraphFrame) -> dict[str, np.ndarray]:
     }
 
 
-PointPart = tuple[np.ndarray, list[str], np.ndarray, np.ndarray]
-
-
-def _part(
-    points: list[np.ndarray], labels: list[str], color: tuple[int, int, int], radius: float
-) -> PointPart:
-    return (
-        np.asarray(points, dtype=np.float64).reshape(-1, 3),
-        labels,
-        np.tile(color, (len(points), 1)),
-        np.full(len(points), radius),
-    )
-
-
-def _points_columns(
-    parts: list[tuple[np.ndarray, list[str], np.ndarray, np.ndarray]],
-) -> tuple[Any, list[int]]:
-    import rerun as rr
-
-    pos = [p for p, *_ in parts]
-    lengths = [len(p) for p in pos]
-    cols = rr.Points3D.columns(
-        positions=np.concatenate(pos).reshape(-1, 3) if pos else np.zeros((0, 3)),
-        labels=[label for _, labels, _, _ in parts for label in labels],
-        colors=np.concatenate([c for *_, c, _ in parts]).reshape(-1, 3).astype(np.uint8) if parts else None,
-        radii=np.concatenate([r for *_, r in parts]).astype(np.float32) if parts else None,
-    )
-    return cols, lengths
-
-
 def split_edges(graph: GraphFrame) -> dict[str, np.ndarray]:
     """The edges [k, 2] between robot nodes and those touching an object node (both ends finite)."""
     n = len(graph.types)
@@ -303,7 +249,7 @@ def log_graph(rec: rr.RecordingStream, ep: EpisodeView) -> None:
             parts[name].append((graph.positions[idx], [graph.labels[i] for i in idx], colors, radii))
         idx = nodes["invalid_nodes"]
         labels = [f"{graph.labels[i]} ✗ {graph.reasons[i] or 'invalid'}" for i in idx]
-        parts["invalid_nodes"].append(_part(list(graph.positions[idx]), labels, INVALID_COLOR, 0.03))
+        parts["invalid_nodes"].append(point_part(list(graph.positions[idx]), labels, INVALID_COLOR, 0.03))
         for name, e in split_edges(graph).items():
             strips[name].append(graph.positions[e])  # [k, 2, 3]
         if cam is not None and cam.T_base_cam is not None:
@@ -311,7 +257,7 @@ def log_graph(rec: rr.RecordingStream, ep: EpisodeView) -> None:
             rays.append(r)
             ray_labels += lab
     for name, plist in parts.items():
-        cols, lengths = _points_columns(plist)
+        cols, lengths = points_columns(plist)
         rr.send_columns(f"world/graph/{name}", indexes=times, columns=cols.partition(lengths), recording=rec)
     for name, color in (("kinematic_edges", KINEMATIC_EDGE_COLOR), ("object_edges", OBJECT_EDGE_COLOR)):
         lengths = [len(s) for s in strips[name]]
@@ -336,281 +282,6 @@ def log_graph(rec: rr.RecordingStream, ep: EpisodeView) -> None:
             columns=cols.partition([len(r) for r in rays]),
             recording=rec,
         )
-
-
-# ------------------------------------------------------------------------------ CoT future
-
-
-def _vec3(v: Any) -> np.ndarray | None:
-    if v is None:
-        return None
-    try:
-        a = np.asarray(v, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        return None
-    return a[:3] if a.size >= 3 and np.all(np.isfinite(a[:3])) else None
-
-
-def future_objects(record: dict[str, Any]) -> list[tuple[str, np.ndarray]]:
-    """(label, base-frame position) of each object the CoT imagines at t' (record ``future_objects``)."""
-    out = []
-    for obj in record.get("future_objects") or ():
-        if isinstance(obj, dict):
-            pos = _vec3(obj.get("position"))
-            if pos is not None:
-                out.append((str(obj.get("label", "")), pos))
-    return out
-
-
-def future_boxes(record: dict[str, Any]) -> list[tuple[str, list[float]]]:
-    """(label, xyxy box in the graph camera) of each object the CoT imagines at t'."""
-    out = []
-    for obj in record.get("future_objects") or ():
-        box = obj.get("bbox") if isinstance(obj, dict) else None
-        if isinstance(box, list) and len(box) == 4 and all(isinstance(v, int | float) for v in box):
-            out.append((str(obj.get("label", "")), [float(v) for v in box]))
-    return out
-
-
-def future_frame(record: dict[str, Any], key: str, fallback: int) -> int:
-    """t' (``key`` = "future_frame") or t'' ("future_state_frame") of a record, else ``fallback``."""
-    v = record.get(key)
-    return int(v) if isinstance(v, int) and not isinstance(v, bool) else fallback
-
-
-def future_state_vector(record: dict[str, Any], joints: Sequence[str]) -> np.ndarray | None:
-    """The imagined joint vector at t'' in ``joints`` order (NaN for a null or absent joint)."""
-    fs = record.get("future_state")
-    if not isinstance(fs, dict) or not isinstance(fs.get("joints"), list):
-        return None
-    names = fs.get("joint_names") or list(joints)
-    by_name = {n: v for n, v in zip(names, fs["joints"], strict=False)}
-    return np.array(
-        [float(by_name[j]) if isinstance(by_name.get(j), int | float) else np.nan for j in joints]
-    )
-
-
-def future_end_effectors(record: dict[str, Any]) -> list[tuple[str, np.ndarray]]:
-    """(end-effector name, base-frame position) the CoT gives for t''."""
-    fs = record.get("future_state")
-    out: list[tuple[str, np.ndarray]] = []
-    for item in (fs.get("end_effectors") or ()) if isinstance(fs, dict) else ():
-        if isinstance(item, dict):
-            p = _vec3(item.get("position"))
-            if p is not None:
-                out.append((str(item.get("name") or item.get("arm") or ""), p))
-    return out
-
-
-def _actual_at(graph: GraphFrame | None, types: tuple[str, ...], label: str) -> np.ndarray | None:
-    """The first valid, finite node of one of ``types`` labelled ``label`` in a graph."""
-    if graph is None:
-        return None
-    for i, (ty, lab) in enumerate(zip(graph.types, graph.labels, strict=True)):
-        if ty in types and lab == label and graph.valid[i] and np.all(np.isfinite(graph.positions[i])):
-            return graph.positions[i]
-    return None
-
-
-def log_future(rec: rr.RecordingStream, ep: EpisodeView) -> None:
-    """The CoT's imagined future (objects at t', end effectors at t'') beside the graph's actual
-    positions at those frames, with a line from each imagined position to the actual one; the
-    imagined boxes on the graph camera's image."""
-    import rerun as rr
-
-    c, g = ep.cot, ep.graph
-    if c is None or not c.records:
-        return
-    graph_at = {int(ep.frame_index[p]): gr for p, gr in zip(g.frames, g.graphs, strict=True)} if g else {}
-    dt = ep.delta_t
-    parts: dict[str, list[PointPart]] = {
-        k: []
-        for k in ("objects_imagined", "objects_actual", "end_effectors_imagined", "end_effectors_actual")
-    }
-    offsets: list[list[np.ndarray]] = []
-    boxes: list[tuple[str, list[float]]] = []
-    box_lengths: list[int] = []
-    for p, record in zip(c.frames, c.records, strict=True):
-        t = int(ep.frame_index[p])
-        segs: list[np.ndarray] = []
-        for kind, key, fallback, types, tag in (
-            ("objects", "future_frame", (t // dt) * dt + dt, ("object",), "t'"),
-            ("end_effectors", "future_state_frame", t + dt, ("end_effector",), "t''"),
-        ):
-            when = future_frame(record, key, fallback)
-            items = future_objects(record) if kind == "objects" else future_end_effectors(record)
-            im_pos, im_lab, act_pos, act_lab = [], [], [], []
-            for label, pos in items:
-                im_pos.append(pos)
-                im_lab.append(f"{label} imagined ({tag}={when})")
-                actual = _actual_at(graph_at.get(when), types, label)
-                if actual is not None:
-                    act_pos.append(actual)
-                    act_lab.append(f"{label} actual ({tag}={when})")
-                    segs.append(np.stack([pos, actual]))
-            radius = 0.025 if kind == "objects" else 0.02
-            parts[f"{kind}_imagined"].append(_part(im_pos, im_lab, IMAGINED_COLOR, radius))
-            actual_color = ACTUAL_FUTURE_COLOR if kind == "objects" else ROBOT_COLOR
-            parts[f"{kind}_actual"].append(_part(act_pos, act_lab, actual_color, radius))
-        offsets.append(segs)
-        fb = future_boxes(record)
-        boxes += fb
-        box_lengths.append(len(fb))
-    times = time_columns(ep, c.frames)
-    for name, plist in parts.items():
-        if any(len(pp[1]) for pp in plist):
-            cols, lengths = _points_columns(plist)
-            rr.send_columns(
-                f"world/future/{name}", indexes=times, columns=cols.partition(lengths), recording=rec
-            )
-    if any(offsets):
-        strips = [s for segs in offsets for s in segs]
-        cols = rr.LineStrips3D.columns(
-            strips=np.asarray(strips, dtype=np.float32).reshape(-1, 2, 3),
-            colors=np.tile(IMAGINED_COLOR, (len(strips), 1)).astype(np.uint8),
-            radii=np.full(len(strips), 0.003, dtype=np.float32),
-        )
-        rr.send_columns(
-            "world/future/offsets",
-            indexes=times,
-            columns=cols.partition([len(s) for s in offsets]),
-            recording=rec,
-        )
-    if boxes:
-        xyxy = np.asarray([b for _, b in boxes], dtype=np.float64)
-        cols = rr.Boxes2D.columns(
-            centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
-            half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
-            labels=[f"{label} at t'" for label, _ in boxes],
-            colors=np.tile(IMAGINED_COLOR, (len(boxes), 1)).astype(np.uint8),
-        )
-        rr.send_columns(
-            f"world/cameras/{ep.graph_camera}/image/future_boxes",
-            indexes=times,
-            columns=cols.partition(box_lengths),
-            recording=rec,
-        )
-
-
-# ------------------------------------------------------------------------------ time series
-
-
-def _series(rec: rr.RecordingStream, path: str, indexes: Iterable[rr.TimeColumn], values: np.ndarray) -> None:
-    import rerun as rr
-
-    rr.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=values), recording=rec)
-
-
-def log_joint_series(rec: rr.RecordingStream, ep: EpisodeView) -> None:
-    """Each joint's state and command: the 150 Hz streams on the clock, the per-frame values on both."""
-    import rerun as rr
-
-    for j, joint in enumerate(ep.joint_names):
-        root = f"timeseries/joints/{joint}"
-        for s in ep.joint_streams:
-            ok = np.isfinite(s.position[:, j])
-            if not ok.any():
-                continue
-            color = STATE_COLOR if s.name == "state" else COMMAND_COLOR
-            rec.log(
-                f"{root}/{s.name}", rr.SeriesLines(colors=[color], names=[f"{s.name} (150 Hz)"]), static=True
-            )
-            _series(rec, f"{root}/{s.name}", [clock_column(s.stamp_ns[ok])], s.position[ok, j])
-        for name, arr in (("frame_state", ep.state), ("frame_command", ep.command)):
-            if arr is None:
-                continue
-            ok = np.nonzero(np.isfinite(arr[:, j]))[0]
-            if ok.size == 0:
-                continue
-            rec.log(
-                f"{root}/{name}",
-                rr.SeriesPoints(
-                    colors=[STATE_COLOR if name == "frame_state" else COMMAND_COLOR],
-                    names=[name.replace("_", " ") + " (frame)"],
-                    markers=["circle"],
-                    marker_sizes=[1.5],
-                ),
-                static=True,
-            )
-            _series(rec, f"{root}/{name}", time_columns(ep, ok), arr[ok, j])
-    log_imagined_state(rec, ep)
-
-
-def log_imagined_state(rec: rr.RecordingStream, ep: EpisodeView) -> None:
-    """The CoT's imagined state at t'' = t + Δt, plotted at t'' so it overlays the actual state there."""
-    import rerun as rr
-
-    c = ep.cot
-    if c is None:
-        return
-    pos_of = {int(f): i for i, f in enumerate(ep.frame_index)}
-    targets, vectors = [], []
-    for p, record in zip(c.frames, c.records, strict=True):
-        t = int(ep.frame_index[p])
-        q = future_state_vector(record, ep.joint_names)
-        tpp = future_frame(record, "future_state_frame", t + ep.delta_t)
-        if q is None or tpp not in pos_of:
-            continue
-        targets.append(pos_of[tpp])
-        vectors.append(q)
-    if not targets:
-        return
-    order = np.argsort(np.asarray(targets), kind="stable")
-    frames = np.asarray(targets)[order]
-    q = np.asarray(vectors)[order]
-    for j, joint in enumerate(ep.joint_names):
-        ok = np.isfinite(q[:, j])
-        if not ok.any():
-            continue
-        path = f"timeseries/joints/{joint}/imagined"
-        rec.log(
-            path,
-            rr.SeriesPoints(
-                colors=[IMAGINED_COLOR],
-                names=["CoT imagined (t+Δt)"],
-                markers=["diamond"],
-                marker_sizes=[2.0],
-            ),
-            static=True,
-        )
-        _series(rec, path, time_columns(ep, frames[ok]), q[ok, j])
-
-
-def log_alignment_series(rec: rr.RecordingStream, ep: EpisodeView) -> None:
-    """Each stream's |Δt| (ms) per frame; flagged frames (not valid) as red crosses."""
-    import rerun as rr
-
-    for a in ep.alignment:
-        root = f"timeseries/align/{a.stream}"
-        absdt = np.abs(a.dt_ns) / 1e6
-        ok = np.nonzero(np.isfinite(absdt))[0]
-        rec.log(f"{root}/abs_dt_ms", rr.SeriesLines(names=[f"{a.stream} |Δt| ms"]), static=True)
-        if ok.size:
-            _series(rec, f"{root}/abs_dt_ms", time_columns(ep, ok), absdt[ok])
-        bad = np.nonzero(~a.valid)[0]
-        if bad.size:
-            rec.log(
-                f"{root}/flagged",
-                rr.SeriesPoints(
-                    colors=[INVALID_COLOR],
-                    markers=["cross"],
-                    marker_sizes=[4.0],
-                    names=[f"{a.stream} flagged"],
-                ),
-                static=True,
-            )
-            _series(rec, f"{root}/flagged", time_columns(ep, bad), np.nan_to_num(absdt[bad], nan=0.0))
-    if ep.frame_valid is not None:
-        bad = np.nonzero(~ep.frame_valid)[0]
-        if bad.size:
-            rec.log(
-                "timeseries/align/frame_invalid",
-                rr.SeriesPoints(
-                    colors=[INVALID_COLOR], markers=["asterisk"], marker_sizes=[5.0], names=["frame invalid"]
-                ),
-                static=True,
-            )
-            _series(rec, "timeseries/align/frame_invalid", time_columns(ep, bad), np.zeros(bad.size))
 
 
 # ------------------------------------------------------------------------------------ text

@@ -16,7 +16,7 @@ from annotator.config import CotConfig
 from annotator.errors import WorkdirError
 from annotator.perception.images import decode_depth_units
 from annotator.shards import columns as C
-from annotator.view.episode import (
+from annotator.view.model import (
     MEDIA_TYPES,
     CameraView,
     CotView,

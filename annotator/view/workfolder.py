@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 from annotator import artifacts
 from annotator.config import PipelineConfig
 from annotator.errors import WorkdirError
-from annotator.view.episode import (
+from annotator.view.model import (
     MEDIA_TYPES,
     AlignSeries,
     CameraView,

@@ -57,7 +57,8 @@ def main() -> None:
 
     from annotator.view import ViewOptions, load_episode, open_recording
     from annotator.view.layout import scene_eye
-    from annotator.view.record import FRAME_TIMELINE, record_episode
+    from annotator.view.record import record_episode
+    from annotator.view.timelines import FRAME_TIMELINE
 
     tmp = Path(tempfile.mkdtemp(prefix="view_shots_"))
     opts = ViewOptions(work=args.work, episode=args.episode, save=tmp / "overview.rrd")
@@ -108,7 +109,7 @@ def main() -> None:
     # only the second half of the episode, so the viewer opens in the middle of the task
     from dataclasses import replace
 
-    from annotator.view.episode import CameraView, CotView, GraphView
+    from annotator.view.model import CameraView, CotView, GraphView
 
     half = ep.num_frames // 2
     keep = slice(half, None)

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from annotator.config import PipelineConfig
-from annotator.cot.inputs import EpisodeInputs
+from annotator.cot.inputs import CotInputs
 from annotator.cot.motion import (
     Feasibility,
     GraspEvent,
@@ -56,7 +56,7 @@ class Language:
     generator: str
 
 
-def analyse(inputs: EpisodeInputs, cfg: PipelineConfig) -> Analysis:
+def analyse(inputs: CotInputs, cfg: PipelineConfig) -> Analysis:
     feas = judge_feasibility(inputs, cfg.cot)
     events = grasp_events(inputs, cfg.cot)
     plan = build_plan(inputs, feas, events, cfg.cot.destination)
@@ -71,7 +71,7 @@ def phraser(cfg: PipelineConfig, episode: str, frame: int) -> Phraser:
     return Phraser(cfg.cot.seed, episode, frame)
 
 
-def template_language(inputs: EpisodeInputs, cfg: PipelineConfig, an: Analysis, t: int) -> Language:
+def template_language(inputs: CotInputs, cfg: PipelineConfig, an: Analysis, t: int) -> Language:
     ph = phraser(cfg, inputs.episode, t)
     feas = an.feasibility
     return Language(
@@ -85,7 +85,7 @@ def _opt(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def build_record(inputs: EpisodeInputs, cfg: PipelineConfig, an: Analysis, t: int, lang: Language) -> CotRecord:
+def build_record(inputs: CotInputs, cfg: PipelineConfig, an: Analysis, t: int, lang: Language) -> CotRecord:
     n = inputs.n_frames
     t1, c1, t2, c2 = future_frames(t, cfg.cot.delta_t, n)
     future_objects = []
