@@ -135,6 +135,37 @@ def test_camera_mount_walks_tf_static_to_a_moving_link() -> None:
                                "rotation_xyzw": [0, 0, 0, 1]}], "c")
 
 
+
+def test_one_tf_walk_is_strict_about_loops_for_the_graph_and_the_shards() -> None:
+    """/tf_static is walked once (kinematics.walk_tf_static): the shards' info.json extrinsics use the
+    graph's walk, so a loop is an error there too (the shards used to stop silently, issue #12)."""
+    from dataclasses import replace
+
+    from annotator.config import load_pipeline
+    from annotator.kinematics import walk_tf_static
+    from annotator.shards.meta import camera_mounts
+
+    def rec(parent: str, child: str, x: float) -> dict[str, object]:
+        return {"parent": parent, "child": child, "translation": [x, 0.0, 0.0], "rotation_xyzw": [0, 0, 0, 1]}
+
+    chain = [rec("base_link", "mount", 0.5), rec("mount", "cam", 0.25)]
+    end, T, path = walk_tf_static(chain, "/cam", "base_link")
+    assert (end, path) == ("base_link", ("cam", "mount", "base_link"))
+    np.testing.assert_allclose(T[:3, 3], [0.75, 0.0, 0.0])
+    loop = [rec("a", "cam", 0.1), rec("b", "a", 0.1), rec("a", "b", 0.1)]
+    with pytest.raises(GeometryError, match="loop through 'a'"):
+        walk_tf_static(loop, "cam", "base_link", "tf_static.json")
+
+    cfg = load_pipeline(ROOT / "pipelines" / "sim_food_preparation.toml")
+    cfg = replace(cfg, cameras={"head": replace(cfg.cameras["head"], frame="cam")})
+    got = camera_mounts(cfg, chain, ["head"], "tf_static.json")["head"]
+    assert got["parent"] == "base_link" and got["static"] is True
+    assert got["T_parent_cam"][3] == pytest.approx(0.75)
+    assert camera_mounts(cfg, [], ["head"], "x")["head"] == {"parent": None, "T_parent_cam": None, "static": False}
+    with pytest.raises(GeometryError, match="tf_static.json: frame 'cam'"):
+        camera_mounts(cfg, loop, ["head"], "tf_static.json")
+
+
 SIM_URDF = ROOT / "sample_data" / "robots" / "bimanual_panda" / "bimanual_panda.urdf"
 SIM_LINKS_EXTRA = ["left_leftfinger", "left_rightfinger", "right_rightfinger", "head_camera_optical_frame",
                    "left_wrist_camera_optical_frame", "right_wrist_camera_optical_frame"]

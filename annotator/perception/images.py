@@ -13,6 +13,9 @@ import numpy as np
 
 from annotator.errors import GeometryError
 
+# Raw (uncompressed) depth encodings: the decoded shape is the row's (height, width).
+RAW_DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
+
 
 def _raw(data: bytes, width: int, height: int, step: int, dtype: str, channels: int, where: str,
          copy: bool = True) -> np.ndarray:

@@ -198,13 +198,11 @@ class FrameImages:
         return self.depth_fn() if self.depth_fn is not None else None
 
 
-# Depth encodings whose decoded shape is the row's (height, width): decoded only when read.
-_RAW_DEPTH = ("16uc1", "mono16", "32fc1")
 
 
 def frame_images(inp: GraphInputs, cfg: PipelineConfig, camera: str) -> Callable[[int], FrameImages]:
     """A function frame position -> the camera's depth, colour and segmentation, each decoded when read."""
-    from annotator.perception.images import decode_depth, decode_ids, decode_rgb
+    from annotator.perception.images import RAW_DEPTH_ENCODINGS, decode_depth, decode_ids, decode_rgb
 
     cam = cfg.cameras[camera]
     readers: dict[str, RowReader] = {}
@@ -227,7 +225,7 @@ def frame_images(inp: GraphInputs, cfg: PipelineConfig, camera: str) -> Callable
 
             head = reader("depth").row(i, ["stamp_ns", "encoding", "width", "height"])
             stamp = int(head["stamp_ns"])
-            if str(head["encoding"]).lower() in _RAW_DEPTH:
+            if str(head["encoding"]).lower() in RAW_DEPTH_ENCODINGS:
                 h, w = int(head["height"]), int(head["width"])
             else:  # compressed: the shape is the decoded image's
                 depth = depth_fn()

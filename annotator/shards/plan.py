@@ -12,12 +12,12 @@ import pyarrow.parquet as pq
 from annotator import artifacts
 from annotator.config import PipelineConfig
 from annotator.errors import SchemaError, WorkdirError
+from annotator.perception.images import RAW_DEPTH_ENCODINGS
 from annotator.shards.columns import DEPTH_PNG, DEPTH_RAW, CameraPlan
 from annotator.shards.stats import WeightedValues
 from annotator.workdir import Workdir
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-RAW_DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
 PASSTHROUGH_RGB = ("jpeg", "jpg", "png")
 
 @dataclass
