@@ -15,7 +15,8 @@ through these readers, so a file name or a schema check exists once.
 <episode>/graph/calibration.json            CALIBRATION_FILE
 <episode>/cot/cot.parquet                   COT_FILE (schema cot)
 ```
-The folder layout around them (markers, status, logs) is ``workdir.Workdir``'s.
+The stage tables are written with ``write_table``. The folder layout around them (markers, status,
+logs, temporaries) is ``workdir.Workdir``'s.
 """
 
 from __future__ import annotations
@@ -70,6 +71,15 @@ def _read_checked(path: Path, name: str, stage: str) -> pa.Table:
                           f"rerun 'annotate {stage} --force'")
     check_table(table, schema(name), str(path))
     return table
+
+
+def write_table(path: Path, table: pa.Table) -> None:
+    """Write a stage table (frames, graph, cot) the one way they are written: zstd, pyarrow's defaults
+    otherwise (deterministic: the same table gives the same bytes). ``path`` is inside the stage's
+    temporary folder (``Workdir.stage_output``), so no half-written file is ever seen."""
+    import pyarrow.parquet as pq
+
+    pq.write_table(table, path, compression="zstd")
 
 
 def read_frames(path: Path) -> pa.Table:

@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from annotator import alignment as al
-from annotator.artifacts import FRAMES_FILE, META_ALIGN, REPORT_FILE, STREAMS_DIR
+from annotator.artifacts import FRAMES_FILE, META_ALIGN, REPORT_FILE, STREAMS_DIR, write_table
 from annotator.config import PipelineConfig
 from annotator.errors import AlignmentError, StampError, WorkdirError
 from annotator.workdir import Workdir, dumps_json
@@ -275,7 +275,6 @@ def _clock_warnings(st: Stamps, clock: str) -> list[str]:
 def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     """Align one episode; write align/frames.parquet and align/report.json; return the stats."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     src = work.require(episode, "ingest")
     clock = cfg.streams.clock
@@ -453,7 +452,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     lines = summary_lines(report)
     print("\n".join(lines))
     with work.stage_output(episode, "align") as tmp:
-        pq.write_table(table, tmp / FRAMES_FILE, compression="zstd")
+        write_table(tmp / FRAMES_FILE, table)
         (tmp / REPORT_FILE).write_bytes(dumps_json(report))
     return {
         "frames": n,

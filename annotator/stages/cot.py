@@ -21,7 +21,6 @@ VLM_CACHE = ("cache", "vlm")
 
 def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from annotator import schemas
     from annotator.cot.build import analyse, build_record, template_language
@@ -54,7 +53,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         schema=schemas.schema("cot"),
     )
     with work.stage_output(episode, "cot") as tmp:
-        pq.write_table(table, tmp / artifacts.COT_FILE, compression="zstd")
+        artifacts.write_table(tmp / artifacts.COT_FILE, table)
 
     gens = Counter(r.generator for r in records)
     feas = an.feasibility

@@ -26,7 +26,6 @@ CALIBRATION_FRAMES = 60
 
 def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from annotator.perception.calibration import calibration_check
     from annotator.perception.detectors import make_detector
@@ -53,7 +52,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         stats["cameras_without_pose"] = sorted(inp.camera_missing)
     stats["calibration_px_median"] = {k: v["median_px"] for k, v in calib.per_effector.items()}
     with work.stage_output(episode, "graph") as tmp:
-        pq.write_table(table, tmp / artifacts.GRAPH_FILE, compression="zstd")
+        artifacts.write_table(tmp / artifacts.GRAPH_FILE, table)
         atomic_write_bytes(tmp / artifacts.CALIBRATION_FILE, dumps_json(calib.to_dict()))
     return _jsonable(stats)
 

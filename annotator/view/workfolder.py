@@ -177,7 +177,6 @@ def _truth_objects(ingest: Path, rows: np.ndarray | None) -> TruthObjects | None
 def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> EpisodeView:
     """The episode's data from every complete stage of the work folder."""
     ingest = work.require(episode, "ingest")
-    streams = ingest / artifacts.STREAMS_DIR
     clock = _clock_column(cfg)
     joints = cfg.robot.joints
     info = artifacts.read_optional_json(ingest / artifacts.CAMERA_INFO_FILE, {})
@@ -228,12 +227,12 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         if n and f"{ref}.rgb" not in rows:
             rows[f"{ref}.rgb"] = np.arange(n)  # the reference defines the frames
     else:
-        ref_t = _read(streams / f"{ref}.rgb.parquet", [clock])
+        ref_t = _read(artifacts.stream_path(work, episode, f"{ref}.rgb"), [clock])
         stamp_ns = np.sort(np.asarray(ref_t.column(clock).to_numpy(), dtype=np.int64))  # log order -> stamps
         frame_index = np.arange(stamp_ns.shape[0], dtype=np.int64)
         for cam in cfg.cameras:
             for kind in ("rgb", "depth"):
-                path = streams / f"{cam}.{kind}.parquet"
+                path = artifacts.stream_path(work, episode, f"{cam}.{kind}")
                 if not path.is_file():
                     continue
                 st = np.asarray(_read(path, [clock]).column(clock).to_numpy(), dtype=np.int64)
@@ -303,7 +302,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
     cameras: list[CameraView] = []
     for cam, ccfg in cfg.cameras.items():
         rgb_rows = rows.get(f"{cam}.rgb")
-        rgb_path = streams / f"{cam}.rgb.parquet"
+        rgb_path = artifacts.stream_path(work, episode, f"{cam}.rgb")
         if rgb_rows is None or not rgb_path.is_file():
             continue
         K, w, h = _camera_k(info, cam)
@@ -313,7 +312,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
         depth: tuple[np.ndarray, ...] = ()
         meter = 1.0 / ccfg.depth_scale
         drows = rows.get(f"{cam}.depth")
-        dpath = streams / f"{cam}.depth.parquet"
+        dpath = artifacts.stream_path(work, episode, f"{cam}.depth")
         if cam == cfg.graph.camera and ccfg.depth and drows is not None and dpath.is_file():
             dhave = np.nonzero(drows >= 0)[0]
             depth, meter = depth_images(dpath, drows[dhave], ccfg.depth_scale)
@@ -338,8 +337,8 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
     joint_streams = [
         s
         for s in (
-            _joint_series(streams / "joint_state.parquet", "state", joints, clock),
-            _joint_series(streams / "joint_command.parquet", "command", joints, clock),
+            _joint_series(artifacts.stream_path(work, episode, "joint_state"), "state", joints, clock),
+            _joint_series(artifacts.stream_path(work, episode, "joint_command"), "command", joints, clock),
         )
         if s is not None
     ]
