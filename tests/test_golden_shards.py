@@ -1,32 +1,78 @@
 """The shards of the sample episode are pinned byte for byte.
 
 ``annotate run`` on ``sample_data/episodes/*.mcap`` with ``pipelines/sim_food_preparation.toml``
-must give exactly these files. The digests were recorded before the issue #12 refactor (moving
-modules must not change one byte of output). If a deliberate change of the data moves them, record
-the new digests here in the same commit and say why in its message.
+must give exactly these files. The digests were recorded from the shards written before the issue #12
+refactor (moving modules must not change one byte of output). If a deliberate change of the data moves
+them, record the new digests here in the same commit and say why in its message.
+
+Three values in the shards depend on where the checkout lies (the log's and the URDF's absolute
+paths in meta/, and the pipeline hash computed over them), so the digests are taken with those
+values masked: the JSON files with the checkout's path and the pipeline hash replaced by
+placeholders; each Parquet file over the bytes of every column chunk exactly as written (pages,
+encodings, compression), its row-group layout, and its Arrow schema with all its metadata except the
+pipeline hash. Every other byte is covered.
 
 The digests depend on the locked versions of pyarrow, numpy and opencv (Parquet encoding, JPEG
-decoding): a lock-file upgrade that moves them is a data change too, and is reviewed as one.
+decoding) and on ``annotator.__version__`` (in the metadata): an upgrade that moves them is a data
+change too, and is reviewed as one.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import pyarrow.parquet as pq
 from conftest import ROOT
 
+from annotator.shards.columns import PIPELINE_HASH_KEY
+
 SAMPLE_DIGESTS = {
-    "data/shard-00000.parquet": "40f53959b5bb291c480c212bbdd79b101b6c85cd135733afe07e5c7d561dc51c",
-    "meta/episodes.jsonl": "624e32f942d91bc7b8f8e8f9ac194dde490aef0ec7e5e5e8dc90c52eee941e18",
+    "data/shard-00000.parquet": "e439f11084b8bed445abde2555137606bee998289ecf6618c4d662831f959e88",
+    "meta/episodes.jsonl": "fd79ebcf646488e987e03689548a60b4d2594fd8c2d3ff50b05976ca9a8f4d22",
     "meta/episodes_stats.jsonl": "57249aefa9e18a05dbd64fd0b10aa07a45ecb2690e8616bfaf53fe95960a2975",
-    "meta/info.json": "96607e726c674de711b972fca2e91bc739c9daf91681b8b5b505e177ad679a64",
+    "meta/info.json": "7b792f48611a85f2405ca3a18c56d923913fe0c333f1336faf17e973b3d43166",
     "meta/split.json": "1c2f6942d2dd495dea63d8fb203e56ecf8a83224806035f85a48c250db7d47aa",
     "meta/stats.json": "3c558179da6cbb39dcc3469e3c798bf12d4c0a99ebeb1ac3e47af3f0aeaba6e8",
 }
+
+
+def parquet_digest(path: Path) -> str:
+    """Every column chunk's bytes as written, the row groups, and the Arrow schema less the pipeline hash."""
+    h = hashlib.sha256()
+    md = pq.read_metadata(path)
+    data = path.read_bytes()
+    for g in range(md.num_row_groups):
+        rg = md.row_group(g)
+        h.update(f"row group {g}: {rg.num_rows}\n".encode())
+        for c in range(rg.num_columns):
+            cc = rg.column(c)
+            start = cc.dictionary_page_offset if cc.has_dictionary_page else cc.data_page_offset
+            h.update(f"{cc.path_in_schema} {cc.compression} {cc.total_compressed_size}\n".encode())
+            h.update(data[start : start + cc.total_compressed_size])
+    schema = pq.read_schema(path)
+    meta = {k: v for k, v in (schema.metadata or {}).items() if k != PIPELINE_HASH_KEY}
+    h.update(schema.with_metadata(meta).serialize().to_pybytes())
+    return h.hexdigest()
+
+
+def shard_digests(out: Path, root: Path) -> dict[str, str]:
+    pipeline_hash = json.loads((out / "meta" / "info.json").read_text())["pipeline"]["hash"]
+    got = {}
+    for p in sorted(out.rglob("*")):
+        if not p.is_file():
+            continue
+        if p.suffix == ".parquet":
+            assert pq.read_schema(p).metadata[PIPELINE_HASH_KEY] == pipeline_hash.encode()
+            got[str(p.relative_to(out))] = parquet_digest(p)
+        else:
+            text = p.read_text().replace(str(root), "<ROOT>").replace(pipeline_hash, "<PIPELINE_HASH>")
+            got[str(p.relative_to(out))] = hashlib.sha256(text.encode()).hexdigest()
+    return got
 
 
 def test_sample_episode_shards_are_byte_identical(tmp_path: Path) -> None:
@@ -41,8 +87,19 @@ def test_sample_episode_shards_are_byte_identical(tmp_path: Path) -> None:
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
     )
     assert res.returncode == 0, res.stdout + res.stderr
-    got = {
-        str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(out.rglob("*")) if p.is_file()
-    }
-    assert got == SAMPLE_DIGESTS
+    assert shard_digests(out, ROOT.resolve()) == SAMPLE_DIGESTS
+
+
+def test_the_digest_sees_a_changed_byte(tmp_path: Path) -> None:
+    """The masked digest still covers the data: one flipped byte in a column chunk changes it."""
+    import pyarrow as pa
+
+    path = tmp_path / "t.parquet"
+    pq.write_table(pa.table({"x": list(range(100))}), path, compression="none")
+    before = parquet_digest(path)
+    cc = pq.read_metadata(path).row_group(0).column(0)
+    raw = bytearray(path.read_bytes())
+    start = cc.dictionary_page_offset if cc.has_dictionary_page else cc.data_page_offset
+    raw[start + cc.total_compressed_size - 1] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    assert parquet_digest(path) != before
