@@ -2,7 +2,8 @@
 
 One command, the usual three destinations: spawn a viewer (with a bounded memory limit), connect to
 a running one (``--connect URL``), or write an ``.rrd`` file (``--save FILE.rrd``) on a headless
-machine. What is logged where: ``annotator.view.record``; the layout: ``annotator.view.layout``;
+machine. What is logged where: ``annotator.view.record`` (with ``future``, ``series``, ``timelines``); the data
+logged: ``annotator.view.model``; the layout: ``annotator.view.layout``;
 docs/view.md.
 """
 
