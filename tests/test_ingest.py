@@ -351,10 +351,10 @@ def test_rerun_skips_and_fresh_run_is_byte_identical(
 
 
 def test_row_groups_bound_memory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import annotator.stages.ingest as ingest
+    import annotator.ingest_streams as streams_mod
 
-    monkeypatch.setattr(ingest, "ROW_BATCH", 16)
-    monkeypatch.setattr(ingest, "IMAGE_BATCH", 5)
+    monkeypatch.setattr(streams_mod, "ROW_BATCH", 16)
+    monkeypatch.setattr(streams_mod, "IMAGE_BATCH", 5)
     log = tmp_path / "ep.mcap"
     write_log(log, "mcap")
     cfg = load_pipeline(write_pipeline(tmp_path))
