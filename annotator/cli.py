@@ -6,9 +6,11 @@ printed with its traceback, exit 1. Heavy modules are imported inside the verbs 
 
 from __future__ import annotations
 
+import importlib
 import sys
 import traceback
 from pathlib import Path
+from types import ModuleType
 from typing import Annotated, cast
 
 import typer
@@ -219,8 +221,47 @@ def status(work: WorkOpt) -> None:
     typer.echo(status_report(work).render())
 
 
+def _click_modules() -> list[ModuleType]:
+    """The click modules whose exceptions typer may raise: typer >= 0.29 bundles its own click
+    (``typer._click``, whose exceptions are not subclasses of the click package's), older typers use
+    the click package. Both are looked up, so either kind of typer works."""
+    mods = []
+    for name in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            mods.append(importlib.import_module(name))
+        except ImportError:
+            continue
+    return mods
+
+
+def _usage_error(err: BaseException) -> int | None:
+    """Print a click exception the click way in at most 3 lines (usage, hint, ``Error: ...``) and
+    return exit code 2; None when ``err`` is not a click exception. Bare ``annotate`` prints its help."""
+    mods = [m for m in _click_modules() if isinstance(err, m.ClickException)]
+    if not mods:
+        return None
+    mod = mods[0]
+    if isinstance(err, getattr(mod, "NoArgsIsHelpError", ())):
+        err.show()  # type: ignore[attr-defined]
+        return 2
+    lines = []
+    ctx = getattr(err, "ctx", None)
+    if isinstance(err, mod.UsageError) and ctx is not None:
+        lines.append(" ".join(ctx.get_usage().split()))
+        if ctx.command.get_help_option(ctx) is not None:
+            lines.append(f"Try '{ctx.command_path} {ctx.help_option_names[0]}' for help.")
+    lines.append("Error: " + " ".join(err.format_message().split()))  # type: ignore[attr-defined]
+    typer.echo("\n".join(lines), err=True)
+    return 2
+
+
 def main() -> None:
-    """Console entry point: maps errors to one line and an exit code."""
+    """Console entry point: maps errors to one line and an exit code.
+
+    Usage errors (a missing or malformed option, an unknown option or verb): usage, hint and
+    ``Error: ...``, exit 2. ``AnnotatorError``: ``error: ...``, exit 2. Anything else is a bug:
+    traceback, exit 1.
+    """
     try:
         code = app(standalone_mode=False)
         # standalone_mode=False makes click *return* a typer.Exit's code instead of raising it.
@@ -235,12 +276,10 @@ def main() -> None:
     except (typer.Abort, KeyboardInterrupt):
         typer.echo("aborted", err=True)
         sys.exit(130)
-    except Exception as err:  # a bug: show everything
-        import click
-
-        if isinstance(err, click.ClickException):
-            err.show()
-            sys.exit(err.exit_code)
+    except Exception as err:  # a usage error, or a bug: show everything
+        usage = _usage_error(err)
+        if usage is not None:
+            sys.exit(usage)
         traceback.print_exc()
         sys.exit(1)
 

@@ -56,7 +56,11 @@ def main(argv: list[str]) -> int:
     report = "--report" in argv[1:]
     found = problems(read_lock(lock_path), installed())
     if report:
-        print(f"{len(found)} distributions differ from {lock_path}:" if found else f"the venv equals {lock_path}")
+        print(
+            f"{len(found)} distributions differ from {lock_path}:"
+            if found
+            else f"the venv equals {lock_path}"
+        )
         for line in found:
             print(f"  {line}")
         return 0
