@@ -19,7 +19,8 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 ROOT = Path(__file__).resolve().parent.parent
 PIPELINES = ROOT / "pipelines"
-REALDATA = (ROOT.parent / "shared" / "realdata").resolve()
+# Real third-party logs and URDFs, vendored with their licences (tests/data/realdata/README.md).
+REALDATA = ROOT / "tests" / "data" / "realdata"
 
 # The default simulated episode of the test suite: short and small, but long enough for a full
 # bimanual pick and place.

@@ -28,7 +28,7 @@ from annotator.schemas import check_table, schema
 from annotator.stages import align
 from annotator.stages.runner import run_stage
 from annotator.workdir import Workdir
-from tests.conftest import PIPELINES, ROOT
+from tests.conftest import PIPELINES, REALDATA, ROOT
 
 EP = "ep0"
 EPOCH = 1_765_000_000_000_000_000
@@ -410,7 +410,7 @@ def test_rerun_is_byte_identical_and_cli_prints_summary(tmp_path: Path, cfg: Pip
 
 
 # ----------------------------------------------------------------------------- real stamps
-REALSENSE = Path("../shared/realdata/logs/realsense_d4xx_rgbd_test_rs.bag")
+REALSENSE = REALDATA / "logs" / "realsense_d4xx_rgbd_test_rs.bag"
 RS_COLOR = "/device_0/sensor_1/Color_0/image/data"
 RS_DEPTH = "/device_0/sensor_0/Depth_0/image/data"
 
@@ -423,7 +423,7 @@ def realsense_stamps() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     from rosbags.rosbag1 import Reader
 
     out: dict[str, tuple[list[int], list[int]]] = {RS_COLOR: ([], []), RS_DEPTH: ([], [])}
-    with Reader(ROOT / REALSENSE) as reader:
+    with Reader(REALSENSE) as reader:
         conns = [c for c in reader.connections if c.topic in out]
         for conn, log_time, raw in reader.messages(connections=conns):
             _seq, sec, nsec = struct.unpack_from("<III", raw, 0)
@@ -456,7 +456,6 @@ def realsense_episode(tmp_path: Path, with_depth: bool) -> tuple[Workdir, Pipeli
     return work, cfg
 
 
-@pytest.mark.skipif(not (ROOT / REALSENSE).is_file(), reason="realdata not present")
 def test_realsense_depth_and_colour_that_never_overlap_are_refused(tmp_path: Path) -> None:
     work, cfg = realsense_episode(tmp_path, with_depth=True)
     with pytest.raises(AlignmentError, match=f"topic {RS_DEPTH} .* does not overlap the reference {RS_COLOR}"):

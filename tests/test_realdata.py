@@ -1,6 +1,7 @@
-"""Every real third-party log in ../shared/realdata/logs either reads correctly or fails with its reason.
+"""Every real third-party log in tests/data/realdata/logs either reads correctly or fails with its reason.
 
-Counts and types are the ones documented in ../shared/realdata/README.md.
+Counts and types are the ones documented with the files' origins; origins and licences:
+tests/data/realdata/README.md.
 """
 
 from __future__ import annotations
@@ -17,12 +18,9 @@ from annotator.errors import LogError
 from annotator.sources import open_log
 from annotator.stages.ingest import ingest_logs
 from annotator.workdir import Workdir
+from tests.conftest import REALDATA
 
-ROOT = Path(__file__).resolve().parent.parent
-REALDATA = (ROOT.parent / "shared" / "realdata").resolve()
 LOGS = REALDATA / "logs"
-
-pytestmark = pytest.mark.skipif(not LOGS.is_dir(), reason=f"{LOGS} is not on this machine")
 
 # What each file is known to hold: format, total messages, {topic: (type, count)} for the topics we check.
 EXPECTED: dict[str, tuple[str, int, dict[str, tuple[str, int]]]] = {

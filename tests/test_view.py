@@ -31,9 +31,9 @@ from annotator.view.model import (
 )
 from annotator.view.record import record_episode
 from annotator.view.timelines import CLOCK_TIMELINE, FRAME_TIMELINE
+from tests.conftest import REALDATA
 
-ROOT = Path(__file__).resolve().parent.parent
-WX200 = (ROOT.parent / "shared" / "realdata" / "robots" / "interbotix_xsarm" / "wx200.urdf").resolve()
+WX200 = REALDATA / "robots" / "interbotix_xsarm" / "wx200.urdf"
 
 
 # ------------------------------------------------------------------------------------ reading back
@@ -198,7 +198,7 @@ def synthetic_episode(frames: int = 24) -> EpisodeView:
         cot=CotView(fi.copy(), tuple(f"SCENE: frame {f}" for f in fi), tuple(records)),
         align_report=json.dumps({"frames": frames}),
         delta_t=5,
-        urdf=WX200 if WX200.is_file() else None,
+        urdf=WX200,
         graph_camera="head",
         stages=("ingest", "align", "graph", "cot"),
     )
@@ -283,7 +283,6 @@ def test_synthetic_recording_round_trip(tmp_path: Path) -> None:
     assert "Alignment report" in static_value(got["/text/alignment_report"], "TextDocument:text")[0]
 
 
-@pytest.mark.skipif(not WX200.is_file(), reason="needs ../shared/realdata (the WidowX URDF)")
 def test_robot_model_is_posed_from_joint_states(tmp_path: Path) -> None:
     ep = synthetic_episode()
     assert ep.state is not None
