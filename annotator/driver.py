@@ -39,7 +39,7 @@ from typing import Any, Literal, get_args
 
 from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, episode_id, plan_episodes
-from annotator.errors import AnnotatorError, ConfigError
+from annotator.errors import AnnotatorError, ConfigError, MissingExtraError
 from annotator.workdir import STAGES, Workdir, remove_stale_temporaries
 
 Executor = Literal["local", "ray"]
@@ -309,19 +309,25 @@ def _infrastructure_failure(work_root: Path, unit: EpisodePlan | Path, why: str)
     return EpisodeOutcome(str(log), episode, {stage: "failed"}, reason)
 
 
-def ray_init(address: str | None, num_cpus: int | None = None) -> Any:
-    """Connect to a cluster at ``address`` or start a small local one on 127.0.0.1; return ``ray``."""
-    # Before the import: Ray reads some of these when it is imported. Loopback only, no token
-    # authentication, no usage statistics (a local cluster must not be reachable from outside).
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+# Loopback only, no token authentication, no usage statistics; the user's own values are kept. Ray
+# reads them at its first import in the process (ray 2.61 locks RAY_AUTH_MODE in then): import via import_ray.
+RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_AUTH_MODE": "disabled"}
+
+
+def import_ray() -> Any:
+    """``import ray`` with RAY_ENV set first; MissingExtraError without the ray extra."""
+    for key, value in RAY_ENV.items():
+        os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError as err:
-        from annotator.errors import MissingExtraError
-
         raise MissingExtraError("ray", "ray", "--executor ray") from err
+    return ray
+
+
+def ray_init(address: str | None, num_cpus: int | None = None) -> Any:
+    """Connect to a cluster at ``address`` or start a small local one on 127.0.0.1; return ``ray``."""
+    ray = import_ray()
     if not ray.is_initialized():
         if address:
             ray.init(address=address, log_to_driver=False)
@@ -381,8 +387,8 @@ def _run_ray(
 
 def _ray_is_initialized() -> bool:
     try:
-        import ray
-    except ImportError:
+        ray = import_ray()
+    except MissingExtraError:
         return False
     return bool(ray.is_initialized())
 

@@ -6,6 +6,7 @@ up to cot, v2 up to graph, so a run redoes only cheap stages and the counts say 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -354,3 +355,29 @@ def test_ray_matches_local_and_retries_only_infrastructure_failures(
     assert not by["doomed"].ok and "failed 2 times" in by["doomed"].reason and "\n" not in by["doomed"].reason
     assert by["doomed"].stages == {"ingest": "failed"}
     assert status_report(work).failures[("doomed", "ingest")] == by["doomed"].reason
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_ray_from_the_console_script_matches_local(
+    template: tuple[Path, tuple[Path, Path]], tmp_path: Path
+) -> None:
+    """`annotate run --executor ray` as a user runs it: the installed console script in a fresh process
+    whose environment has no RAY_* variable (the CLI sets Ray's before ray is first imported)."""
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("the ray extra is not installed")
+    annotate = Path(sys.executable).with_name("annotate")
+    assert annotate.is_file(), f"{annotate}: the console script is not installed (pip install -e .)"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env |= {"PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
+    tpl, logs = template
+    for executor in ("local", "ray"):
+        work = copy_work(tpl, tmp_path / f"W_{executor}")
+        args = ["run", *map(str, logs), "--pipeline", str(PIPELINE), "--work", str(work)]
+        args += ["--out", str(tmp_path / f"S_{executor}"), "--executor", executor, "--workers", "2"]
+        res = subprocess.run(
+            [str(annotate), *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
+        )
+        assert res.returncode == 0 and "Traceback" not in res.stderr, (executor, res.stdout, res.stderr)
+        assert "cot" in res.stdout, res.stdout
+    assert tree_bytes(tmp_path / "S_ray") == tree_bytes(tmp_path / "S_local")
