@@ -68,7 +68,8 @@ def log_robot(rec: rr.RecordingStream, ep: EpisodeView) -> list[str]:
     # Geometry under world/<robot name>/ in the URDF's named link frames; its static joint transforms
     # at world/robot/tf_static, the moving ones at world/robot/joints/<joint>.
     tree = rru.UrdfTree.from_file_path(ep.urdf, "world", static_transform_entity_path="world/robot/tf_static")
-    tree.log_urdf_to_recording(rec)
+    # rerun-sdk 0.46 renamed log_urdf_to_recording (now deprecated) to log_to_recording
+    (getattr(tree, "log_to_recording", None) or tree.log_urdf_to_recording)(rec)
     if ep.state is None:
         return []
     index = {j: i for i, j in enumerate(ep.joint_names)}
