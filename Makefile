@@ -18,8 +18,8 @@ SAMPLE_LOG := $(wildcard sample_data/episodes/*.mcap)
 # `make demo` (the package) and `make test` (with the dev and ray extras) get the same versions on
 # every machine. torch==2.13.0 is the local CPU build (pip finds it through its find-links; a plain
 # `torch` would pull a multi-GB CUDA build). The package itself is built without build isolation,
-# with the locked setuptools. requirements/check_env.py then refuses a venv that holds anything
-# the lock does not pin (a dependency added without `make lock`), a CUDA torch or nvidia-* packages.
+# with the locked setuptools. requirements/check_env.py then refuses a venv where a package we need
+# is not pinned by the lock (a dependency added without `make lock`), a CUDA torch or nvidia-* packages.
 LOCK := requirements/lock.txt
 PIP := $(BIN)/pip install -q --disable-pip-version-check
 CHECK_ENV := $(BIN)/python requirements/check_env.py $(LOCK)
@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml $(LOCK) | $(BIN)/python
 
 $(DEV_STAMP): $(STAMP)
 	$(PIP) -c $(LOCK) torch==2.13.0 --no-build-isolation -e '.[dev,ray]'
-	$(CHECK_ENV)
+	$(CHECK_ENV) --extras dev,ray
 	touch $@
 
 install: $(STAMP)
@@ -80,7 +80,7 @@ test-latest:
 	test -x $(LATEST_VENV)/bin/python || $(PY) -m venv $(LATEST_VENV)
 	$(LATEST_VENV)/bin/pip install -q --disable-pip-version-check --upgrade --upgrade-strategy eager \
 	    torch==2.13.0 -e '.[dev,ray]'
-	$(LATEST_VENV)/bin/python requirements/check_env.py $(LOCK) --report
+	$(LATEST_VENV)/bin/python requirements/check_env.py $(LOCK) --extras dev,ray --report
 	$(LATEST_VENV)/bin/python -m pytest
 
 bench: $(STAMP)
