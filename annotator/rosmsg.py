@@ -19,6 +19,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from annotator.geometry import quat_xyzw_from_matrix
@@ -58,6 +59,56 @@ def ros1_typestore() -> Typestore:
         if name not in store.types:
             store.register(get_types_from_msg(text, name))
     return store
+
+
+def normalize_msgtype(name: str) -> str:
+    """``pkg/msg/Type`` of a type name; ``pkg/Type`` (the ROS 1 spelling, which some rosbag2 and MCAP
+    writers keep) gains its ``/msg/``."""
+    parts = name.strip().split("/")
+    if len(parts) == 2 and all(parts):
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name.strip()
+
+
+# Old ROS 1 definitions (before Fuerte) embed the header as roslib/Header; the parser reads the
+# field ``Header header`` as std_msgs/Header, which such a bag never defines.
+_LEGACY_ALIASES = {"std_msgs/msg/Header": "roslib/msg/Header"}
+
+
+def complete_types(typs: dict[str, Any], default: Typestore) -> dict[str, Any]:
+    """``typs`` (rosbags field definitions) plus every type they reference but do not define.
+
+    A missing ``std_msgs/Header`` is the embedded ``roslib/Header`` where there is one; any other
+    missing type comes from ``default`` (the distribution's store). References neither defines stay
+    missing (decoding them fails with the type's name).
+    """
+    out = dict(typs)
+    todo = list(out)
+    while todo:
+        fields = out[todo.pop()][1]
+        for _name, desc in fields:
+            for ref in _references(desc):
+                if ref in out:
+                    continue
+                alias = _LEGACY_ALIASES.get(ref)
+                if alias in out:
+                    out[ref] = out[alias]
+                elif ref in default.fielddefs:
+                    out[ref] = default.fielddefs[ref]
+                else:
+                    continue
+                todo.append(ref)
+    return out
+
+
+def _references(desc: Any) -> list[str]:
+    """Type names a rosbags field descriptor refers to (``(NAME, t)``, ``(ARRAY|SEQUENCE, (desc, n))``)."""
+    kind, arg = desc
+    if kind == Nodetype.NAME:
+        return [arg]
+    if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+        return _references(arg[0])
+    return []
 
 
 @functools.cache

@@ -13,7 +13,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from annotator.config import load_pipeline
-from annotator.errors import LogError
 from annotator.sources import open_log
 from annotator.stages.ingest import ingest_logs
 from annotator.workdir import Workdir
@@ -80,16 +79,24 @@ EXPECTED: dict[str, tuple[str, int, dict[str, tuple[str, int]]]] = {
             "/turtle1/pose": ("turtlesim/msg/Pose", 1344),
         },
     ),
-}
-# Logs that must fail, with the reason the error has to give.
-REFUSED = {
-    "rosbag2_talker_sqlite3": "yields no messages although metadata.yaml lists 20",
-    "rosbag2_talker_mcap": "yields no messages although metadata.yaml lists 20",
+    # rosbag2 metadata version 4: rosbags alone yields none of these (QoS spelled apart), we all 20
+    **{
+        f"rosbag2_talker_{storage}": (
+            "rosbag2",
+            20,
+            {
+                "/topic": ("std_msgs/msg/String", 10),
+                "/rosout": ("rcl_interfaces/msg/Log", 10),
+                "/parameter_events": ("rcl_interfaces/msg/ParameterEvent", 0),
+            },
+        )
+        for storage in ("sqlite3", "mcap")
+    },
 }
 
 
 def test_every_file_is_covered() -> None:
-    assert sorted(p.name for p in LOGS.iterdir()) == sorted([*EXPECTED, *REFUSED])
+    assert sorted(p.name for p in LOGS.iterdir()) == sorted(EXPECTED)
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
@@ -164,13 +171,6 @@ def test_turtlesim_legacy_tf_decodes() -> None:
         q = tf[100].transforms[0].transform.rotation
         assert abs(q.x**2 + q.y**2 + q.z**2 + q.w**2 - 1) < 1e-6
         assert len(static.transforms) >= 1
-
-
-@pytest.mark.parametrize("name", sorted(REFUSED))
-def test_empty_storages_are_refused(name: str) -> None:
-    with pytest.raises(LogError, match=REFUSED[name]) as err:
-        open_log(LOGS / name)
-    assert name in str(err.value)
 
 
 RERUN_PIPELINE = """

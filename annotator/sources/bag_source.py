@@ -3,7 +3,16 @@
 This is what rosbags' ``AnyReader`` does, minus its one assumption we cannot keep: AnyReader tells
 ROS 1 from ROS 2 by the ``.bag`` suffix, we by the content (``open_log``). Types are registered from
 the definitions embedded in the bag's connections (ROS 1 always has them; ROS 2 sqlite3 bags since
-Iron); without them ROS 2 Humble's (ROS 1 Noetic's) definitions are used.
+Iron); without them ROS 2 Humble's (ROS 1 Noetic's) definitions are used, and so they are for types
+an embedded definition references without defining (``rosmsg.complete_types``: pre-Fuerte bags embed
+``roslib/Header``). A message that decodes under its embedded definition only by leaving bytes over
+is decoded with the distribution's definition when that one fits exactly (test fixtures embed
+truncated definitions).
+
+Messages of a ROS 2 bag folder are read storage by storage, pairing each storage's connections with
+metadata.yaml's by topic and type: rosbags also compares the QoS profiles, which metadata version 4
+spells differently from its storages (0 against the maximum for "no deadline"), and then yields
+nothing. Per-message compression (mode 'message') is undone here.
 """
 
 from __future__ import annotations
@@ -14,7 +23,15 @@ from typing import Any
 
 from annotator import rosmsg
 from annotator.errors import LogError
-from annotator.sources.base import LogSource, Message, TopicInfo, decode, merge_topic, normalize_topic
+from annotator.sources.base import (
+    LogSource,
+    Message,
+    TopicInfo,
+    decode,
+    decompress_message,
+    merge_topic,
+    normalize_topic,
+)
 
 
 class BagSource(LogSource):
@@ -63,8 +80,7 @@ class BagSource(LogSource):
 
         typs: dict[str, Any] = {}
         if any(not c.msgdef.data for c in self._reader.connections):
-            default = rosmsg.ros1_typestore() if self._ros1 else rosmsg.TYPESTORE
-            typs.update(default.fielddefs)
+            typs.update((rosmsg.ros1_typestore() if self._ros1 else rosmsg.TYPESTORE).fielddefs)
         sep = "=" * 80 + "\n"
         for conn in self._reader.connections:
             fmt, data = conn.msgdef.format, conn.msgdef.data
@@ -82,6 +98,11 @@ class BagSource(LogSource):
                     f"{self.path}: topic {conn.topic}: the embedded definition of {conn.msgtype} does not parse "
                     f"({_reason(err)}); the bag is corrupt"
                 ) from err
+        default = rosmsg.ros1_typestore() if self._ros1 else rosmsg.TYPESTORE
+        typs = rosmsg.complete_types(typs, default)
+        # types whose embedded definition differs from the distribution's: a second try on leftovers
+        self._alt = {name for name, fd in typs.items() if name in default.fielddefs and default.fielddefs[name] != fd}
+        self._default = default
         store = get_typestore(Stores.EMPTY)
         try:
             store.register(typs)
@@ -109,16 +130,47 @@ class BagSource(LogSource):
         self, wanted: set[str] | None, start_ns: int | None = None, end_ns: int | None = None
     ) -> Iterator[tuple[Any, int, bytes]]:
         conns = [c for c in self._reader.connections if wanted is None or normalize_topic(c.topic) in wanted]
-        if wanted is not None and not conns:
+        if not conns:
             return
         try:
-            yield from self._reader.messages(connections=conns, start=start_ns, stop=end_ns)
+            if self._ros1:
+                yield from self._reader.messages(connections=conns, start=start_ns, stop=end_ns)
+            else:
+                yield from self._raw2(conns, start_ns, end_ns)
         except Exception as err:  # ReaderError, sqlite3, lz4/bz2 errors
             if isinstance(err, LogError):
                 raise
             raise LogError(
                 f"{self.path}: corrupt {self.format} while reading messages ({_reason(err)})"
             ) from err
+
+    def _raw2(self, conns: list[Any], start_ns: int | None, end_ns: int | None) -> Iterator[tuple[Any, int, bytes]]:
+        """rosbags' DirectoryReader.messages, pairing connections by topic and type only."""
+        folder = self._reader.storage
+        storages = getattr(folder, "storages", None)
+        if storages is None:  # not a folder reader: nothing to pair
+            yield from self._reader.messages(connections=conns, start=start_ns, stop=end_ns)
+            return
+        per_message = (folder.metadata.compression_mode or "") == "message"
+        ours = {(c.topic, c.msgtype): c for c in conns}
+        for storage in storages:
+            pairs = {x.id: ours[(x.topic, x.msgtype)] for x in storage.connections if (x.topic, x.msgtype) in ours}
+            wanted = [x for x in storage.connections if x.id in pairs]
+            if not wanted:
+                continue
+            for sconn, timestamp, data in storage.messages(wanted, start_ns, end_ns):
+                yield pairs[sconn.id], timestamp, bytes(decompress_message(data)) if per_message else data
+
+    def _decode(self, raw: bytes, msgtype: str) -> tuple[Any, bool]:
+        from rosbags.serde import SerdeError
+
+        msg, trimmed = decode(self._store, raw, msgtype, ros1=self._ros1)
+        if trimmed and msgtype in self._alt:
+            try:
+                return decode(self._default, raw, msgtype, ros1=self._ros1)[0], False
+            except (SerdeError, KeyError):
+                pass
+        return msg, trimmed
 
     def messages(
         self, topics: Iterable[str] | None = None, start_ns: int | None = None, end_ns: int | None = None
@@ -128,15 +180,23 @@ class BagSource(LogSource):
         wanted = self._resolve(topics)
         for conn, timestamp, raw in self._raw(wanted, start_ns, end_ns):
             topic = normalize_topic(conn.topic)
+            msgtype = rosmsg.normalize_msgtype(conn.msgtype)
             try:
-                msg, trimmed = decode(self._store, raw, conn.msgtype, ros1=self._ros1)
-            except (SerdeError, KeyError) as err:
+                msg, trimmed = self._decode(raw, msgtype)
+            except KeyError as err:
                 raise LogError(
-                    f"{self.path}: topic {topic}: a {conn.msgtype} message does not decode ({_reason(err)})"
+                    f"{self.path}: topic {topic}: a {msgtype} message does not decode (its definition uses "
+                    f"{err.args[0]}, which neither the bag nor ROS {'Noetic' if self._ros1 else 'Humble'} "
+                    "defines); the bag's connection header is incomplete"
+                ) from err
+            except SerdeError as err:
+                raise LogError(
+                    f"{self.path}: topic {topic}: a {msgtype} message does not decode ({_reason(err)}); "
+                    "its data does not match the bag's message definition"
                 ) from err
             if trimmed:
                 self._note_trimmed(topic)
-            yield Message(topic, conn.msgtype, int(timestamp), msg)
+            yield Message(topic, msgtype, int(timestamp), msg)
 
 
 def _reason(err: BaseException) -> str:

@@ -15,8 +15,11 @@ from types import TracebackType
 from typing import Any, Literal
 
 from annotator.errors import LogError
+from annotator.rosmsg import normalize_msgtype
 
 SourceFormat = Literal["mcap", "rosbag1", "rosbag2"]
+
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 
 
 def normalize_topic(topic: str) -> str:
@@ -96,7 +99,9 @@ class LogSource:
 
 
 def merge_topic(infos: dict[str, TopicInfo], topic: str, msgtype: str, count: int) -> None:
-    """Add one connection to ``infos`` (merging connections of one topic)."""
+    """Add one connection to ``infos`` (merging connections of one topic); ``pkg/Type`` is read as
+    ``pkg/msg/Type``."""
+    msgtype = normalize_msgtype(msgtype) if msgtype else msgtype
     old = infos.get(topic)
     if old is None:
         infos[topic] = TopicInfo(msgtype, count, (msgtype,))
@@ -105,13 +110,32 @@ def merge_topic(infos: dict[str, TopicInfo], topic: str, msgtype: str, count: in
     infos[topic] = TopicInfo(old.msgtype, old.count + count, types)
 
 
+def decompress_message(data: bytes | memoryview) -> bytes | memoryview:
+    """A ROS 2 payload as CDR: one compressed per message (rosbag2's compression mode 'message', read
+    without its metadata.yaml) is a zstd frame, which no CDR payload can be (those start 00 0x)."""
+    if bytes(data[:4]) != ZSTD_MAGIC:
+        return data
+    import zstandard
+
+    try:
+        return zstandard.ZstdDecompressor().decompressobj().decompress(bytes(data))
+    except zstandard.ZstdError as err:
+        from rosbags.serde import SerdeError
+
+        raise SerdeError(f"a per-message zstd frame does not decompress ({err})") from err
+
+
 def decode(store: Any, data: bytes | memoryview, msgtype: str, ros1: bool) -> tuple[Any, bool]:
     """Decode with a rosbags typestore; tolerate bytes after the end of the message.
 
     Returns ``(message, trimmed)``; ``trimmed`` is True when trailing bytes were dropped. Anything else
-    that does not decode raises rosbags' ``SerdeError``.
+    that does not decode raises rosbags' ``SerdeError``. A per-message zstd frame (ROS 2) is
+    decompressed first.
     """
     from rosbags.serde import SerdeError
+
+    if not ros1:
+        data = decompress_message(data)
 
     try:
         if ros1:

@@ -1,7 +1,9 @@
 """MCAP files (ROS 2 profile, ``cdr`` messages): mcap's raw reader + rosbags' CDR deserialiser.
 
 The message types come from the file's own ``ros2msg``/``ros2idl`` schemas (what the recorder had);
-a schema without a definition falls back to ROS 2 Humble's. Decoding is rosbags' ``deserialize_cdr``
+a schema without a definition (or a type a definition references without defining) falls back to
+ROS 2 Humble's; ``pkg/Type`` names are read as ``pkg/msg/Type``; payloads compressed one by one with
+zstd (rosbag2's per-message compression, read without metadata.yaml) are decompressed. Decoding is rosbags' ``deserialize_cdr``
 (about twice as fast as mcap_ros2 for JointState, and numpy arrays); a type rosbags cannot parse or
 decode falls back to mcap_ros2's decoder of the embedded schema.
 """
@@ -14,7 +16,15 @@ from typing import IO, Any
 
 from annotator import rosmsg
 from annotator.errors import LogError, TopicError
-from annotator.sources.base import LogSource, Message, TopicInfo, decode, merge_topic, normalize_topic
+from annotator.sources.base import (
+    LogSource,
+    Message,
+    TopicInfo,
+    decode,
+    decompress_message,
+    merge_topic,
+    normalize_topic,
+)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -139,14 +149,15 @@ class McapSource(LogSource):
                     typs.update(get_types_from_msg(text, schema.name))
                 elif schema.encoding == "ros2idl" and text.strip():
                     typs.update(get_types_from_idl(text))
-                elif schema.name in rosmsg.TYPESTORE.types:
+                elif rosmsg.normalize_msgtype(schema.name) in rosmsg.TYPESTORE.types:
                     missing_defs = True
                 else:
-                    self._bad_schema.add(schema.name)
+                    self._bad_schema.add(rosmsg.normalize_msgtype(schema.name))
             except (TypesysError, ValueError, KeyError):
-                self._bad_schema.add(schema.name)
+                self._bad_schema.add(rosmsg.normalize_msgtype(schema.name))
         if missing_defs:  # Humble's definitions under the file's own
             typs = {**rosmsg.TYPESTORE.fielddefs, **typs}
+        typs = rosmsg.complete_types(typs, rosmsg.TYPESTORE)
         store = get_typestore(Stores.EMPTY)
         try:
             store.register(typs)
@@ -161,7 +172,11 @@ class McapSource(LogSource):
                 f"{self.path}: topic {topic} has message encoding '{channel.message_encoding}', not ROS 2 'cdr'; "
                 "only ROS 2 MCAPs are supported"
             )
-        name = schema.name if schema is not None else ""
+        name = rosmsg.normalize_msgtype(schema.name) if schema is not None else ""
+        try:
+            data = bytes(decompress_message(data))
+        except Exception as err:  # noqa: BLE001 - SerdeError of a broken zstd frame
+            raise LogError(f"{self.path}: topic {topic}: {err}; the log is corrupt") from err
         store = self._typestore()
         if name and name not in self._bad_schema:
             if name not in store.types and name in rosmsg.TYPESTORE.types:
@@ -217,4 +232,6 @@ class McapSource(LogSource):
             if wanted is not None and topic not in wanted:
                 continue
             msg = self._decode(schema, channel, topic, message.data)
-            yield Message(topic, schema.name if schema is not None else "", message.log_time, msg)
+            yield Message(
+                topic, rosmsg.normalize_msgtype(schema.name) if schema is not None else "", message.log_time, msg
+            )
