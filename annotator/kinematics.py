@@ -255,13 +255,17 @@ def _build_chain(text: str, urdf: Path) -> tuple[Any, Any]:
     from pytorch_kinematics.urdf_parser_py.urdf import URDF
     from pytorch_kinematics.urdf_parser_py.xml_reflection import core as xml_core
 
+    from annotator.urdf import kinematic_xml
+
+    text = kinematic_xml(text, urdf)  # what ROS reads: links, joints, materials (checked)
     previous = xml_core.on_error
-    xml_core.on_error = lambda message: None  # "Unknown tag" chatter about gazebo tags
+    xml_core.on_error = lambda message: None  # "Unknown tag" chatter about vendor tags inside links
     try:
         robot = URDF.from_xml_string(text)
         chain = pk.build_chain_from_urdf(text).to(dtype=torch.float64)
     except Exception as err:  # the parser raises anything from ParseError to KeyError
-        raise RobotModelError(f"{urdf}: URDF cannot be parsed ({type(err).__name__}: {err}); fix the file") from err
+        reason = " ".join(str(err).split())[:240]
+        raise RobotModelError(f"{urdf}: URDF cannot be parsed ({type(err).__name__}: {reason}); fix the file") from err
     finally:
         xml_core.on_error = previous
     # Rebuild the static offsets and axes in float64 from the URDF's numbers.
