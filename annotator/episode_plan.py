@@ -50,7 +50,7 @@ def plan_episodes(log: Path, cfg: PipelineConfig) -> list[EpisodePlan]:
     ep = cfg.episodes
     if ep.split == "none":
         return [EpisodePlan(log, stem)]
-    from annotator.sources import normalize_topic, open_log
+    from annotator.sources import normalize_topic, open_log, similar_topics
 
     with open_log(log) as src:
         topics = src.topics()
@@ -59,7 +59,13 @@ def plan_episodes(log: Path, cfg: PipelineConfig) -> list[EpisodePlan]:
         else:
             ref = cfg.align.reference
             topic, key = normalize_topic(cfg.cameras[ref].rgb), f"[cameras.{ref}] rgb"
-        if topic not in topics or topics[topic].count == 0:
+        if topic not in topics:
+            raise TopicError(
+                f"{log}: topic {topic} ({key}) is not in the log ({similar_topics(topic, topics)}), so "
+                f"[episodes] split = \"{ep.split}\" finds no episode; fix {key} in {cfg.source} or set "
+                'split = "none"'
+            )
+        if topics[topic].count == 0:
             raise TopicError(
                 f"{log}: topic {topic} ({key}) has no messages, so [episodes] split = \"{ep.split}\" finds no "
                 f"episode; fix {key} in {cfg.source} or set split = \"none\""

@@ -99,7 +99,9 @@ def test_min_s_and_a_missing_marker_topic_are_clear_errors(demo_log: tuple[Path,
     cfg = load_pipeline(pipeline_for("food_preparation"))
     with pytest.raises(LogError, match=r"session\.mcap: \[episodes\] split = \"topic\" finds 2 piece\(s\), none of at least min_s = 1e\+06 s"):
         plan_episodes(log, with_episodes(cfg, split="topic", topic=MARKER, min_s=1e6))
-    with pytest.raises(TopicError, match=r"session\.mcap: topic /no_such_marker \(\[episodes\] topic\) has no messages"):
+    with pytest.raises(
+        TopicError, match=r"session\.mcap: topic /no_such_marker \(\[episodes\] topic\) is not in the log \(\d+ topics"
+    ):
         plan_episodes(log, with_episodes(cfg, split="topic", topic="/no_such_marker"))
 
 
@@ -152,7 +154,7 @@ def test_a_log_without_the_marker_fails_alone(
     by = {o.episode: o for o in res.outcomes}
     assert by["session_000"].ok and by["session_001"].ok
     bad = by[plain.stem]
-    assert bad.stages == {"ingest": "failed"} and f"topic {MARKER} ([episodes] topic) has no messages" in bad.reason
+    assert bad.stages == {"ingest": "failed"} and f"topic {MARKER} ([episodes] topic) is not in the log" in bad.reason
     assert res.shard_summary["episodes"] == 2  # built from the complete episodes
 
 

@@ -392,7 +392,7 @@ def test_wrong_type_and_similar_names(tmp_path: Path) -> None:
     cfg = load_pipeline(
         write_pipeline(tmp_path, **{'joint_state = "/joint_states"': 'joint_state = "/joint_state"'})
     )
-    with pytest.raises(TopicError, match=r"/joint_state .*similar: /joint_states"):
+    with pytest.raises(TopicError, match=r"/joint_state .*similar sensor_msgs/msg/JointState topics: /joint_states"):
         list(ingest_logs([log], cfg, Workdir(tmp_path / "w")))
 
 

@@ -18,7 +18,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from annotator.errors import LogError
-from annotator.sources.base import LogSource, Message, SourceFormat, TopicInfo, normalize_topic
+from annotator.sources.base import (
+    LogSource,
+    Message,
+    SourceFormat,
+    TopicInfo,
+    normalize_topic,
+    similar_topics,
+)
 
 __all__ = [
     "LogSource",
@@ -28,6 +35,7 @@ __all__ = [
     "detect_format",
     "normalize_topic",
     "open_log",
+    "similar_topics",
 ]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"

@@ -98,6 +98,25 @@ class LogSource:
         self.trimmed[topic] = self.trimmed.get(topic, 0) + 1
 
 
+def similar_topics(topic: str, topics: dict[str, TopicInfo], accepted: tuple[str, ...] = ()) -> str:
+    """The hint for a topic missing from a log: the closest names among topics of an ``accepted`` type
+    (any type when empty), or, where no name is close, the topics of that type; says so when the log
+    has none of that type."""
+    import difflib
+
+    fits = sorted(t for t, i in topics.items() if not accepted or any(m in accepted for m in i.msgtypes))
+    close = difflib.get_close_matches(normalize_topic(topic), fits, n=3, cutoff=0.5)
+    kind = " or ".join(accepted) if accepted else ""
+    if close:
+        return f"similar{' ' + kind if kind else ''} topics: {', '.join(close)}"
+    if accepted and fits:
+        more = f" (+{len(fits) - 3} more)" if len(fits) > 3 else ""
+        return f"{kind} topics in the log: {', '.join(fits[:3])}{more}"
+    if accepted:
+        return f"the log has no {kind} topic among its {len(topics)}"
+    return f"{len(topics)} topics in the log"
+
+
 def merge_topic(infos: dict[str, TopicInfo], topic: str, msgtype: str, count: int) -> None:
     """Add one connection to ``infos`` (merging connections of one topic); ``pkg/Type`` is read as
     ``pkg/msg/Type``."""

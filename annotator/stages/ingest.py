@@ -118,11 +118,10 @@ def _check_topic(
     """TopicError unless ``topic`` is in the log, has messages and one of the ``accepted`` types."""
     info = topics.get(topic)
     if info is None:
-        import difflib
+        from annotator.sources import similar_topics
 
-        close = difflib.get_close_matches(topic, list(topics), n=3, cutoff=0.5)
-        hint = f" (similar: {', '.join(close)})" if close else f" ({len(topics)} topics in the log)"
-        raise TopicError(f"{log}: topic {topic} ({key}) is not in the log{hint}; fix {key} in {cfg.source}")
+        hint = similar_topics(topic, topics, accepted)
+        raise TopicError(f"{log}: topic {topic} ({key}) is not in the log ({hint}); fix {key} in {cfg.source}")
     bad = [t for t in info.msgtypes if t not in accepted]
     if bad:
         raise TopicError(
