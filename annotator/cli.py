@@ -86,6 +86,21 @@ def sim(
 
 
 @app.command()
+def inspect(
+    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags or ROS 2 bag folders")],
+    pipeline_draft: Annotated[
+        Path | None, typer.Option("--pipeline-draft", help="Write a pipeline TOML guessed from the logs here")
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing --pipeline-draft file")] = False,
+) -> None:
+    """What each log holds: topics, types, counts, rates, stamps, image sizes; optionally a pipeline draft."""
+    from annotator.inspect import inspect_logs
+
+    for text in inspect_logs(logs, pipeline_draft, force=force):
+        typer.echo(text)
+
+
+@app.command()
 def ingest(
     logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags or ROS 2 bag folders")],
     pipeline: PipelineOpt,
