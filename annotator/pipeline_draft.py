@@ -203,6 +203,8 @@ def draft_pipeline(surveys: Sequence[LogSurvey]) -> str:
     else:
         out.append("end_effectors = []  # TODO: one end-effector link per arm")
     # ---- cameras
+    if not cams:
+        out += ["", "# TODO: no colour image topic in the log: add [cameras.<name>] with rgb, info and frame"]
     for cam in cams:
         out += ["", f"[cameras.{cam.name}]"]
         rgb = cam.rgb[0]
@@ -222,6 +224,8 @@ def draft_pipeline(surveys: Sequence[LogSurvey]) -> str:
             for other in cam.info:
                 if other is not info:
                     out.append(f"# NOTE: also CameraInfo {other.topic} ({other.image}, frame {other.frame_id or '-'})")
+                    if other.image != info.image:
+                        out.append("# NOTE: the depth stream has intrinsics of its own: depth is not registered to colour")
         else:
             out.append("# TODO: no CameraInfo in the log: give intrinsics = [fx, fy, cx, cy]")
         if cam.frame:
