@@ -94,10 +94,18 @@ def inspect(
     force: Annotated[bool, typer.Option(help="Overwrite an existing --pipeline-draft file")] = False,
 ) -> None:
     """What each log holds: topics, types, counts, rates, stamps, image sizes; optionally a pipeline draft."""
-    from annotator.inspect import inspect_logs
+    from annotator.inspect import survey_logs
+    from annotator.pipeline_draft import check_target, write_draft
 
-    for text in inspect_logs(logs, pipeline_draft, force=force):
+    if pipeline_draft is not None:
+        check_target(pipeline_draft, force)
+    surveys = []
+    for text, survey in survey_logs(logs):  # raises the first unreadable log's error at the end
         typer.echo(text)
+        surveys.append(survey)
+    if pipeline_draft is not None:
+        write_draft([s for s in surveys if s is not None], pipeline_draft, force=force)
+        typer.echo(f"pipeline draft: {pipeline_draft} (check every GUESS, fill every TODO)")
 
 
 @app.command()

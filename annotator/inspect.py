@@ -135,7 +135,7 @@ class _Acc:
             self.encoding = str(msg.encoding)
             self.image = f"{msg.width}x{msg.height} {msg.encoding}"
         elif self.msgtype == "sensor_msgs/msg/CompressedImage":
-            from annotator.stages.ingest import compressed_encoding
+            from annotator.ingest_streams import compressed_encoding
 
             data = bytes(np.asarray(msg.data, dtype=np.uint8).tobytes())
             got = compressed_encoding(str(msg.format), data)
@@ -270,30 +270,20 @@ def render(s: LogSurvey) -> str:
     return "\n".join(lines)
 
 
-def inspect_logs(logs: Sequence[Path], draft: Path | None = None, force: bool = False) -> Iterator[str]:
-    """``annotate inspect``: each log's survey as text, then (with ``draft``) the pipeline draft written
-    atomically. A log that cannot be read is reported on its line and the others still shown; the
-    first such error is raised at the end (exit 2), and no draft is written then."""
-    from annotator.errors import AnnotatorError, ConfigError
 
-    if draft is not None and Path(draft).exists() and not force:
-        raise ConfigError(f"{draft}: already exists; pass another --pipeline-draft path or --force")
-    surveys: list[LogSurvey] = []
+def survey_logs(logs: Sequence[Path]) -> Iterator[tuple[str, LogSurvey | None]]:
+    """``annotate inspect``: each log's text and survey. A log that cannot be read yields its one-line
+    reason (and None) and the others are still read; the first such error is raised at the end."""
+    from annotator.errors import AnnotatorError
+
     failed: AnnotatorError | None = None
     for log in logs:
         try:
             survey = survey_log(Path(log))
         except AnnotatorError as err:
             failed = failed or err
-            yield f"{log}: cannot be read: {err}"
+            yield f"{log}: cannot be read: {err}", None
             continue
-        surveys.append(survey)
-        yield render(survey) + "\n"
+        yield render(survey) + "\n", survey
     if failed is not None:
         raise failed
-    if draft is not None:
-        from annotator.pipeline_draft import draft_pipeline
-        from annotator.workdir import atomic_write_bytes
-
-        atomic_write_bytes(Path(draft), draft_pipeline(surveys).encode())
-        yield f"pipeline draft: {draft} (check every GUESS, fill every TODO)"

@@ -27,7 +27,9 @@ import json
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
+from annotator.errors import ConfigError
 from annotator.inspect import IMAGE_TYPES, INFO_TYPE, JOINT_TYPE, TF_TYPES, LogSurvey, TopicSurvey
 
 # Topic path components that say what a stream is, not which camera it belongs to.
@@ -294,6 +296,20 @@ def draft_pipeline(surveys: Sequence[LogSurvey]) -> str:
     if missing:
         out.insert(3, "# NOTE: " + "; ".join(f"{log} lacks {', '.join(ts)}" for log, ts in missing))
     return "\n".join(out) + "\n"
+
+
+def check_target(path: Path, force: bool) -> None:
+    """ConfigError where the draft would overwrite a file (without ``force``)."""
+    if path.exists() and not force:
+        raise ConfigError(f"{path}: already exists; pass another --pipeline-draft path or --force")
+
+
+def write_draft(surveys: Sequence[LogSurvey], path: Path, force: bool = False) -> None:
+    """Write the draft through a temporary file and a rename."""
+    from annotator.workdir import atomic_write_bytes
+
+    check_target(path, force)
+    atomic_write_bytes(path, draft_pipeline(surveys).encode())
 
 
 def _rate(t: TopicSurvey) -> str:

@@ -11,7 +11,7 @@ from conftest import pipeline_for
 
 from annotator import rosmsg
 from annotator.config import load_pipeline
-from annotator.episodes import plan_episodes
+from annotator.episode_plan import plan_episodes
 from annotator.errors import TopicError
 from annotator.sources import open_log, similar_topics
 from annotator.stages.ingest import JOINT_TYPES
