@@ -14,7 +14,7 @@ messages with a non-zero stamp): 0 for a recorder stamping on receipt, seconds f
 
 from __future__ import annotations
 
-import statistics
+from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,7 +94,7 @@ class _Acc:
         self.last_log: int | None = None
         self.first_stamp: int | None = None
         self.last_stamp: int | None = None
-        self.offsets: list[int] = []
+        self.offsets = array("q")  # header - log time, ns (8 bytes a message)
         self.frame_id = ""
         self.image = ""
         self.size = (0, 0)
@@ -109,7 +109,7 @@ class _Acc:
         self.first_log = log_ns if self.first_log is None else min(self.first_log, log_ns)
         self.last_log = log_ns if self.last_log is None else max(self.last_log, log_ns)
         header = getattr(msg, "header", None)
-        stamp = _stamp_ns(header.stamp) if header is not None and hasattr(header, "stamp") else None
+        stamp = _stamp_ns(getattr(header, "stamp", None))
         if stamp is not None:
             self.first_stamp = stamp if self.first_stamp is None else min(self.first_stamp, stamp)
             self.last_stamp = stamp if self.last_stamp is None else max(self.last_stamp, stamp)
@@ -164,7 +164,7 @@ class _Acc:
             last_log_ns=self.last_log,
             first_stamp_ns=self.first_stamp,
             last_stamp_ns=self.last_stamp,
-            offset_ns=int(statistics.median_low(self.offsets)) if self.offsets else None,
+            offset_ns=_median_low(self.offsets),
             frame_id=self.frame_id,
             image=self.image,
             width=self.size[0],
@@ -176,8 +176,19 @@ class _Acc:
         )
 
 
-def _stamp_ns(t: Any) -> int:
-    return int(t.sec) * 1_000_000_000 + int(getattr(t, "nanosec", getattr(t, "nsec", 0)))
+def _median_low(values: array[int]) -> int | None:
+    if not values:
+        return None
+    arr = np.sort(np.frombuffer(values, dtype=np.int64))
+    return int(arr[(len(arr) - 1) // 2])
+
+
+def _stamp_ns(t: Any) -> int | None:
+    """Nanoseconds of a header stamp; None where the field is not a ROS time (custom types)."""
+    try:
+        return int(t.sec) * 1_000_000_000 + int(getattr(t, "nanosec", getattr(t, "nsec", 0)))
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def _repeats(names: tuple[str, ...], positions: list[np.ndarray]) -> tuple[tuple[str, str], ...]:

@@ -309,7 +309,10 @@ def write_draft(surveys: Sequence[LogSurvey], path: Path, force: bool = False) -
     from annotator.workdir import atomic_write_bytes
 
     check_target(path, force)
-    atomic_write_bytes(path, draft_pipeline(surveys).encode())
+    try:
+        atomic_write_bytes(path, draft_pipeline(surveys).encode())
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot write the pipeline draft ({err.strerror}); pass another path") from err
 
 
 def _rate(t: TopicSurvey) -> str:

@@ -144,6 +144,8 @@ def test_bad_log_and_existing_draft_are_one_line_errors(tmp_path: Path) -> None:
     existing.write_text("keep me\n")
     res = annotate("inspect", good, "--pipeline-draft", existing)
     assert res.returncode == 2 and "already exists" in res.stderr and existing.read_text() == "keep me\n"
+    res = annotate("inspect", good, "--pipeline-draft", existing / "draft.toml")  # under a file
+    assert res.returncode == 2 and "cannot write the pipeline draft" in res.stderr, res.stderr
 
 
 def fill_draft(draft: str, urdf: Path, task_pipeline: Path) -> str:
