@@ -58,6 +58,8 @@ class TopicSurvey:
     repeats: tuple[tuple[str, str], ...] = ()
     # tf: (parent, child) pairs seen.
     transforms: tuple[tuple[str, str], ...] = ()
+    # std_msgs/String: the first message (its first 64 kB), e.g. a simulator's JSON metadata.
+    text: str = ""
 
     @property
     def rate_hz(self) -> float | None:
@@ -102,6 +104,7 @@ class _Acc:
         self.names: tuple[str, ...] = ()
         self.positions: list[np.ndarray] = []
         self.transforms: dict[tuple[str, str], None] = {}
+        self.text = ""
 
     def add(self, log_ns: int, msg: Any) -> None:
         first = self.read == 0
@@ -153,6 +156,8 @@ class _Acc:
             self.image = f"{msg.width}x{msg.height}{fx}"
         elif self.msgtype == JOINT_TYPE:
             self.names = tuple(str(n) for n in msg.name)
+        elif self.msgtype == STRING_TYPE:
+            self.text = str(msg.data)[:65536]
 
     def survey(self) -> TopicSurvey:
         return TopicSurvey(
@@ -173,6 +178,7 @@ class _Acc:
             joint_names=self.names,
             repeats=_repeats(self.names, self.positions),
             transforms=tuple(self.transforms),
+            text=self.text,
         )
 
 

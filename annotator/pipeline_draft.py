@@ -327,12 +327,17 @@ def _mimics(s: LogSurvey, state: TopicSurvey) -> set[str]:
 
 
 def _sim_labels(s: LogSurvey) -> list[str]:
-    record = s.metadata.get("episode", {})
-    try:
-        labels = json.loads(record.get("json", "{}")).get("segmentation_labels", {})
-    except (ValueError, AttributeError):
-        return []
-    return sorted({str(v) for v in labels.values() if not str(v).endswith("gripper")}) if isinstance(labels, dict) else []
+    """Our simulator's object labels, from its episode metadata (MCAP record or String topic)."""
+    texts = [s.metadata.get("episode", {}).get("json", "")]
+    texts += [t.text for t in s.by_type("std_msgs/msg/String") if "metadata" in t.topic.lower()]
+    for text in texts:
+        try:
+            labels = json.loads(text or "{}").get("segmentation_labels", {})
+        except (ValueError, AttributeError):
+            continue
+        if isinstance(labels, dict) and labels:
+            return sorted({str(v) for v in labels.values() if not str(v).endswith("gripper")})
+    return []
 
 
 def _missing_elsewhere(surveys: Sequence[LogSurvey], used: list[str]) -> list[tuple[str, list[str]]]:

@@ -181,3 +181,20 @@ def test_draft_of_a_simulated_log_runs_to_valid_shards(sim_log: Callable[..., Pa
     assert "frames=" in run.stdout and "failed    0" in run.stdout
     val = annotate("validate", tmp_path / "S")
     assert val.returncode == 0 and ": ok" in val.stdout, val.stdout + val.stderr
+
+
+@pytest.mark.parametrize("fmt", ["rosbag1", "rosbag2"])
+def test_the_draft_does_not_depend_on_the_log_format(
+    sim_log: Callable[..., Path], tmp_path: Path, fmt: str
+) -> None:
+    urdf = ROOT / "sample_data" / "robots" / "bimanual_panda" / "bimanual_panda.urdf"
+    cfgs = []
+    for i, log in enumerate((sim_log(), sim_log(fmt=fmt))):
+        s = survey_log(log)
+        path = tmp_path / f"d{i}.toml"
+        path.write_text(fill_draft(draft_pipeline([s]), urdf, pipeline_for("food_preparation")))
+        cfgs.append(load_pipeline(path))
+    mcap, other = cfgs
+    assert other.cameras == mcap.cameras and other.streams == mcap.streams and other.graph == mcap.graph
+    assert other.robot.end_effectors == mcap.robot.end_effectors == ("left_hand", "right_hand")
+    assert other.robot.base_frame == "base_link" and other.align.reference == "head"
