@@ -15,8 +15,11 @@ from types import TracebackType
 from typing import Any, Literal
 
 from annotator.errors import LogError
+from annotator.rosmsg import normalize_msgtype
 
 SourceFormat = Literal["mcap", "rosbag1", "rosbag2"]
+
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 
 
 def normalize_topic(topic: str) -> str:
@@ -95,8 +98,29 @@ class LogSource:
         self.trimmed[topic] = self.trimmed.get(topic, 0) + 1
 
 
+def similar_topics(topic: str, topics: dict[str, TopicInfo], accepted: tuple[str, ...] = ()) -> str:
+    """The hint for a topic missing from a log: the closest names among topics of an ``accepted`` type
+    (any type when empty), or, where no name is close, the topics of that type; says so when the log
+    has none of that type."""
+    import difflib
+
+    fits = sorted(t for t, i in topics.items() if not accepted or any(m in accepted for m in i.msgtypes))
+    close = difflib.get_close_matches(normalize_topic(topic), fits, n=3, cutoff=0.5)
+    kind = " or ".join(accepted) if accepted else ""
+    if close:
+        return f"similar{' ' + kind if kind else ''} topics: {', '.join(close)}"
+    if accepted and fits:
+        more = f" (+{len(fits) - 3} more)" if len(fits) > 3 else ""
+        return f"{kind} topics in the log: {', '.join(fits[:3])}{more}"
+    if accepted:
+        return f"the log has no {kind} topic among its {len(topics)}"
+    return f"{len(topics)} topics in the log"
+
+
 def merge_topic(infos: dict[str, TopicInfo], topic: str, msgtype: str, count: int) -> None:
-    """Add one connection to ``infos`` (merging connections of one topic)."""
+    """Add one connection to ``infos`` (merging connections of one topic); ``pkg/Type`` is read as
+    ``pkg/msg/Type``."""
+    msgtype = normalize_msgtype(msgtype) if msgtype else msgtype
     old = infos.get(topic)
     if old is None:
         infos[topic] = TopicInfo(msgtype, count, (msgtype,))
@@ -105,13 +129,32 @@ def merge_topic(infos: dict[str, TopicInfo], topic: str, msgtype: str, count: in
     infos[topic] = TopicInfo(old.msgtype, old.count + count, types)
 
 
+def decompress_message(data: bytes | memoryview) -> bytes | memoryview:
+    """A ROS 2 payload as CDR: one compressed per message (rosbag2's compression mode 'message', read
+    without its metadata.yaml) is a zstd frame, which no CDR payload can be (those start 00 0x)."""
+    if bytes(data[:4]) != ZSTD_MAGIC:
+        return data
+    import zstandard
+
+    try:
+        return zstandard.ZstdDecompressor().decompressobj().decompress(bytes(data))
+    except zstandard.ZstdError as err:
+        from rosbags.serde import SerdeError
+
+        raise SerdeError(f"a per-message zstd frame does not decompress ({err})") from err
+
+
 def decode(store: Any, data: bytes | memoryview, msgtype: str, ros1: bool) -> tuple[Any, bool]:
     """Decode with a rosbags typestore; tolerate bytes after the end of the message.
 
     Returns ``(message, trimmed)``; ``trimmed`` is True when trailing bytes were dropped. Anything else
-    that does not decode raises rosbags' ``SerdeError``.
+    that does not decode raises rosbags' ``SerdeError``. A per-message zstd frame (ROS 2) is
+    decompressed first.
     """
     from rosbags.serde import SerdeError
+
+    if not ros1:
+        data = decompress_message(data)
 
     try:
         if ros1:
