@@ -9,6 +9,7 @@ partly hidden keeps the estimate of its latest clear view when its visible point
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -126,23 +127,32 @@ class GripperStates:
 
 
 def gripper_states(inp: GraphInputs, cfg: PipelineConfig) -> GripperStates:
-    n = len(inp.frame_index)
-    ees = list(cfg.robot.end_effectors)
+    """The episode's ``GripperStates`` from its forward kinematics."""
+    return gripper_states_from(inp.model, inp.layout, cfg.robot.end_effectors, inp.link_T, inp.robot_positions)
+
+
+def gripper_states_from(model: Any, layout: Any, end_effectors: Sequence[str], link_T: dict[str, np.ndarray],
+                        robot_positions: np.ndarray) -> GripperStates:
+    """``GripperStates`` of F frames from forward kinematics: ``link_T`` maps each finger link to its
+    ``T_base_link`` (F, 4, 4), ``robot_positions`` (F, R, 3) are the layout's node positions (the graph
+    stage passes a whole episode, the closed-loop evaluation one live frame)."""
+    n = robot_positions.shape[0]
+    ees = list(end_effectors)
     axis = np.full((n, len(ees), 3), np.nan)
     opening = np.full((n, len(ees)), np.nan)
-    tcp = inp.robot_positions[:, list(inp.layout.end_effector_nodes)]
+    tcp = robot_positions[:, list(layout.end_effector_nodes)]
     for e, ee in enumerate(ees):
-        g = inp.model.gripper(ee)
+        g = model.gripper(ee)
         if not g.joints or len(g.finger_links) != 2 or n == 0:
             continue
-        d = inp.link_T[g.finger_links[1]][:, :3, 3] - inp.link_T[g.finger_links[0]][:, :3, 3]
+        d = link_T[g.finger_links[1]][:, :3, 3] - link_T[g.finger_links[0]][:, :3, 3]
         opening[:, e] = np.linalg.norm(d, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             axis[:, e] = d / opening[:, e, None]
     approach = np.full_like(axis, np.nan)
-    for e, node in enumerate(inp.layout.end_effector_nodes):
-        if node > 0 and inp.layout.types[node - 1] == "joint":
-            a = tcp[:, e] - inp.robot_positions[:, node - 1]
+    for e, node in enumerate(layout.end_effector_nodes):
+        if node > 0 and layout.types[node - 1] == "joint":
+            a = tcp[:, e] - robot_positions[:, node - 1]
             a -= np.einsum("fi,fi->f", a, np.nan_to_num(axis[:, e]))[:, None] * np.nan_to_num(axis[:, e])
             with np.errstate(invalid="ignore", divide="ignore"):
                 approach[:, e] = a / np.linalg.norm(a, axis=1, keepdims=True)

@@ -4,10 +4,16 @@ Per frame of the ``[graph] camera``: detect (``[graph] detector``), place each d
 depth image by ``[graph] depth`` (``perception.backprojection``), transform to the base frame, connect
 (chain edges, end effector to every object). Invalid depth or a missing joint state keeps the node,
 flagged. The grasp and occlusion rules are ``perception.grasp``'s.
+
+``frame_graph`` is one frame's work: ``build_graphs`` calls it for every frame of a recorded episode,
+the closed-loop evaluation (``eval.online_graph``) for every control step of a live simulation, so both
+build the same graph from the same images.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -18,6 +24,7 @@ from annotator.perception.grasp import (
     VIEW_POINTS,
     VIEW_TOL_M,
     VIEW_VOXEL_M,
+    GripperStates,
     ObjectView,
     gripper_states,
     held_by,
@@ -30,8 +37,6 @@ from annotator.perception.inputs import GraphInputs, frame_images
 
 def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[dict[str, list[Any]], dict[str, Any]]:
     """The graph table's columns (python lists) and stats."""
-    from annotator.geometry import transform_points
-    from annotator.perception.backprojection import estimate_point
     from annotator.perception.detectors import DetectorInput
 
     g = cfg.graph
@@ -40,7 +45,6 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
     T_all = inp.camera_T[cam]
     images = frame_images(inp, cfg, cam)
     lay = inp.layout
-    n_robot = len(lay.links)
     need_seg = g.detector == "sim"
     cols: dict[str, list[Any]] = {k: [] for k in ("frame_index", "stamp_ns", "image_valid", "node_positions",
                                                    "node_types", "node_labels", "node_valid", "node_reason",
@@ -68,48 +72,20 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
         state_ok = bool(inp.state_valid[f])
         if not state_ok:
             stats["frames_without_state"] += 1
-        T = T_all[f]
-        pose_ok = bool(np.isfinite(T).all())
-        positions = [list(map(float, p)) for p in inp.robot_positions[f]]
-        valid = [state_ok] * n_robot
-        reason = ["" if state_ok else "no joint state at this frame"] * n_robot
-        types = list(lay.types)
-        labels = list(lay.labels)
-        det_rows = []
-        for d in dets:
-            est = estimate_point(imgs.depth, K, d.bbox, d.mask, g.depth, g.min_depth_m, g.max_depth_m)
-            node = len(positions)
-            ok, why = est.valid, est.reason
-            p_base = np.full(3, np.nan)
-            method: str = g.depth
-            if ok and not pose_ok:
-                ok, why = False, "no camera pose at this frame (joint state missing)"
-            if ok:
-                p_base = transform_points(T, np.asarray(est.point_cam))
-                pts = transform_points(T, est.points) if est.points is not None else None
-                held = held_by(pts, grippers, f, g.grasp_radius_m) if g.depth == "centroid" else None
-                if held is not None:
-                    p_base = inp.robot_positions[f, lay.end_effector_nodes[held]].copy()
-                    method = "grasp"
-                    stats["held_detections"] += 1
-            positions.append([float(v) for v in p_base])
-            valid.append(ok)
-            reason.append(why)
-            types.append("object")
-            labels.append(d.label)
-            det_rows.append({"label": d.label, "score": float(d.score), "bbox": [float(b) for b in d.bbox],
-                             "depth_m": float(est.depth_m), "point_cam": [float(v) for v in est.point_cam],
-                             "point_base": [float(v) for v in p_base], "valid": ok, "reason": why, "node": node,
-                             "method": method})
-            if method == "centroid" and est.points is not None and ok:
+        fg = frame_graph(lay, inp.robot_positions[f], state_ok, T_all[f], K, imgs.depth, dets, g, grippers, f)
+        det_rows = [o.row for o in fg.objects]
+        for k, o in enumerate(fg.objects):
+            est, ok, pts = o.estimate, o.row["valid"], o.points_base
+            stats["held_detections"] += int(o.held is not None)
+            if o.row["method"] == "centroid" and est.points is not None and ok:
                 clean = est.occluded <= OCCLUDED_MAX
                 cloud = voxel_means(pts, VIEW_VOXEL_M) if clean else subsample(pts, VIEW_POINTS)
-                views.append(ObjectView(f, len(det_rows) - 1, node, d.label, p_base, cloud, est.occluded,
-                                   VIEW_TOL_M + 0.5 * est.depth_m / K[0, 0]))
+                views.append(ObjectView(f, k, o.row["node"], o.row["label"], np.asarray(o.row["point_base"]), cloud,
+                                        est.occluded, VIEW_TOL_M + 0.5 * est.depth_m / K[0, 0]))
             stats["detections"] += 1
             stats["invalid_detections"] += int(not ok)
-        edges = [list(e) for e in lay.edges]
-        edges += [[ee, n_robot + k] for ee in lay.end_effector_nodes for k in range(len(dets))]
+        positions, types, labels, valid, reason, edges = fg.positions, fg.types, fg.labels, fg.valid, fg.reason, \
+            fg.edges
         stats["object_nodes_per_frame_max"] = max(stats["object_nodes_per_frame_max"], len(dets))
         cols["frame_index"].append(int(inp.frame_index[f]))
         cols["stamp_ns"].append(int(inp.stamp_ns[f]))
@@ -125,3 +101,83 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
                                      for c in cam_names if np.isfinite(inp.camera_T[c][f]).all()])
     stats["kept_through_occlusion"] = keep_through_occlusion(views, cols)
     return cols, stats
+
+
+@dataclass(frozen=True)
+class ObjectNode:
+    """One detection placed in the graph, and what the episode-level rules need of it."""
+
+    # The detection's row of the graph table's ``detections`` column.
+    row: dict[str, Any]
+    # The depth estimate (camera frame) and its visible points in the base frame (``centroid`` mode).
+    estimate: Any
+    points_base: np.ndarray | None
+    # The end effector holding it (index into ``[robot] end_effectors``), or None.
+    held: int | None
+
+
+@dataclass(frozen=True)
+class FrameGraph:
+    """One frame's graph: robot nodes first (the layout's order), then one node per detection."""
+
+    positions: list[list[float]]
+    types: list[str]
+    labels: list[str]
+    valid: list[bool]
+    reason: list[str]
+    edges: list[list[int]]
+    objects: list[ObjectNode]
+
+
+def frame_graph(layout: Any, robot_positions: np.ndarray, state_ok: bool, T_base_cam: np.ndarray, K: np.ndarray,
+                depth: np.ndarray | None, detections: Sequence[Any], graph: Any, grippers: GripperStates | None,
+                f: int) -> FrameGraph:
+    """The graph of frame ``f`` (the row of ``grippers`` to use).
+
+    ``robot_positions`` (R, 3): the layout's nodes in the base frame; ``state_ok``: whether the joint
+    state is valid; ``T_base_cam``: the graph camera's pose (NaN if unknown); ``depth`` (H, W) metres;
+    ``detections``: ``perception.detectors.Detection`` already filtered by score and class; ``graph``:
+    the ``[graph]`` config (depth mode, depth range, grasp radius).
+    """
+    from annotator.geometry import transform_points
+    from annotator.perception.backprojection import estimate_point
+
+    n_robot = len(layout.links)
+    pose_ok = bool(np.isfinite(T_base_cam).all())
+    positions = [list(map(float, p)) for p in robot_positions]
+    valid = [state_ok] * n_robot
+    reason = ["" if state_ok else "no joint state at this frame"] * n_robot
+    types = list(layout.types)
+    labels = list(layout.labels)
+    objects: list[ObjectNode] = []
+    for d in detections:
+        est = estimate_point(depth, K, d.bbox, d.mask, graph.depth, graph.min_depth_m, graph.max_depth_m)
+        node = len(positions)
+        ok, why = est.valid, est.reason
+        p_base = np.full(3, np.nan)
+        method: str = graph.depth
+        pts = None
+        held = None
+        if ok and not pose_ok:
+            ok, why = False, "no camera pose at this frame (joint state missing)"
+        if ok:
+            p_base = transform_points(T_base_cam, np.asarray(est.point_cam))
+            pts = transform_points(T_base_cam, est.points) if est.points is not None else None
+            if graph.depth == "centroid" and grippers is not None:
+                held = held_by(pts, grippers, f, graph.grasp_radius_m)
+            if held is not None:
+                p_base = robot_positions[layout.end_effector_nodes[held]].copy()
+                method = "grasp"
+        positions.append([float(v) for v in p_base])
+        valid.append(ok)
+        reason.append(why)
+        types.append("object")
+        labels.append(d.label)
+        row = {"label": d.label, "score": float(d.score), "bbox": [float(b) for b in d.bbox],
+               "depth_m": float(est.depth_m), "point_cam": [float(v) for v in est.point_cam],
+               "point_base": [float(v) for v in p_base], "valid": ok, "reason": why, "node": node,
+               "method": method}
+        objects.append(ObjectNode(row, est, pts, held))
+    edges = [list(e) for e in layout.edges]
+    edges += [[ee, n_robot + k] for ee in layout.end_effector_nodes for k in range(len(detections))]
+    return FrameGraph(positions, types, labels, valid, reason, edges, objects)

@@ -231,20 +231,7 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
     ik = teleop.ArmIK(scene)
 
     # initial state: both arms at home (IK from the ready posture), fingers open
-    qcmd: dict[str, np.ndarray] = {}
-    for arm in ARMS:
-        qcmd[arm] = ik.solve(
-            arm, np.array(teleop.READY_Q), np.array(teleop.HOME_TCP[arm]), teleop.tcp_rotation(0.0)
-        )
-        ik.posture[arm] = qcmd[arm].copy()
-        for j, v in zip(ARM_JOINTS, qcmd[arm], strict=True):
-            data.qpos[scene.qpos_adr[f"{arm}_{j}"]] = v
-        for j in ("finger_joint", "finger_joint2"):
-            data.qpos[scene.qpos_adr[f"{arm}_{j}"]] = teleop.OPEN
-        for j, v in zip(ARM_JOINTS, qcmd[arm], strict=True):
-            data.ctrl[scene.actuator[f"{arm}_{j}"]] = v
-        data.ctrl[scene.actuator[f"{arm}_finger_joint"]] = teleop.OPEN
-    mujoco.mj_forward(model, data)
+    qcmd = teleop.home_arms(scene, data, ik)
 
     cams = list(CAMERAS)
     clocks = camera_clocks(opts.seconds, PHYSICS_HZ, rng_clock, cams)
@@ -376,15 +363,9 @@ def simulate_episode(opts: SimOptions, index: int) -> Path:
                     else:
                         teleop.detach(data, scene, e.arm, e.label)
                 cmd: dict[str, float] = {}
+                grips = teleop.tick_commands(plan, ik, qcmd, t)
                 for arm in ARMS:
-                    pos, yaw, grip = teleop.sample_plan(plan.waypoints[arm], t)
-                    qcmd[arm] = ik.step(
-                        arm,
-                        qcmd[arm],
-                        pos,
-                        teleop.tcp_rotation(yaw),
-                        max_delta=teleop.MAX_JOINT_SPEED / CONTROL_HZ,
-                    )
+                    grip = grips[arm]
                     for j, v in zip(ARM_JOINTS, qcmd[arm], strict=True):
                         data.ctrl[scene.actuator[f"{arm}_{j}"]] = v
                         cmd[f"{arm}_{j}"] = float(v)

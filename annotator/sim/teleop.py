@@ -231,6 +231,39 @@ class ArmIK:
         return q
 
 
+def home_arms(scene: Scene, data: Any, ik: ArmIK) -> dict[str, np.ndarray]:
+    """Put both arms at home (IK from the ready posture), fingers open, PD targets on the spot; the
+    arms' commanded joint vectors. Sets ``ik.posture`` (the null-space pull) to the home posture."""
+    import mujoco
+
+    qcmd: dict[str, np.ndarray] = {}
+    for arm in ARMS:
+        qcmd[arm] = ik.solve(arm, np.array(READY_Q), np.array(HOME_TCP[arm]), tcp_rotation(0.0))
+        ik.posture[arm] = qcmd[arm].copy()
+        for j, v in zip(ARM_JOINTS, qcmd[arm], strict=True):
+            data.qpos[scene.qpos_adr[f"{arm}_{j}"]] = v
+        for j in ("finger_joint", "finger_joint2"):
+            data.qpos[scene.qpos_adr[f"{arm}_{j}"]] = OPEN
+        for j, v in zip(ARM_JOINTS, qcmd[arm], strict=True):
+            data.ctrl[scene.actuator[f"{arm}_{j}"]] = v
+        data.ctrl[scene.actuator[f"{arm}_finger_joint"]] = OPEN
+    mujoco.mj_forward(scene.model, data)
+    return qcmd
+
+
+def tick_commands(plan: Plan, ik: ArmIK, qcmd: dict[str, np.ndarray], t: float) -> dict[str, float]:
+    """One 150 Hz control tick of the teleoperator at time ``t``: moves each arm's commanded joint
+    vector in ``qcmd`` (in place) towards the plan's TCP pose; returns each arm's finger command."""
+    from annotator.sim.scene import CONTROL_HZ
+
+    grips: dict[str, float] = {}
+    for arm in ARMS:
+        pos, yaw, grip = sample_plan(plan.waypoints[arm], t)
+        qcmd[arm] = ik.step(arm, qcmd[arm], pos, tcp_rotation(yaw), max_delta=MAX_JOINT_SPEED / CONTROL_HZ)
+        grips[arm] = float(grip)
+    return grips
+
+
 def attach(model: Any, data: Any, scene: Scene, arm: str, label: str) -> None:
     """Activate the weld of ``label`` to ``arm``'s hand at their current relative pose."""
     import mujoco
