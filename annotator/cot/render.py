@@ -83,3 +83,52 @@ def render_text(rec: CotRecord, arms: Sequence[Arm], ph: Phraser) -> str:
         future_state_text(rec, arms),
     )
     return "\n".join(f"{tag} {body}" for tag, body in zip(TAGS, sections, strict=True))
+
+
+# ------------------------------------------------------------------------------------------ parsing
+# What a model generates is read back with the same tags (``annotate eval``, the open-loop metrics).
+_NUMBER = r"-?\d+(?:\.\d+)?"
+
+
+def parse_sections(text: str) -> dict[str, str]:
+    """``{tag: body}`` of the tagged lines of a (generated) CoT text; unknown lines are ignored."""
+    out: dict[str, str] = {}
+    for line in text.splitlines():
+        for tag in TAGS:
+            if line.startswith(tag):
+                out.setdefault(tag, line[len(tag):].strip())
+                break
+    return out
+
+
+def parse_feasibility(text: str) -> str | None:
+    """"full" | "partial" | "none" from the TASK line's ``Present: ... Missing: ...``; None if unreadable."""
+    import re
+
+    m = re.search(r"Present: (.*?)\. Missing: (.*?)\.", parse_sections(text).get("TASK:", ""))
+    if m is None:
+        return None
+    present, missing = m.group(1).strip(), m.group(2).strip()
+    if present == "none":
+        return "none"
+    return "full" if missing == "none" else "partial"
+
+
+def parse_future_state(text: str) -> dict[str, dict[str, tuple[float, ...]]]:
+    """The FUTURE STATE numbers per arm: ``{arm: {"joints": (...), "gripper": (g,), "end_effector": (x, y, z)}}``.
+
+    Arms whose part cannot be read (unknown values, a garbled generation) are left out.
+    """
+    import re
+
+    body = parse_sections(text).get("FUTURE STATE:", "")
+    out: dict[str, dict[str, tuple[float, ...]]] = {}
+    pattern = (rf"(\w+) arm joints \(((?:{_NUMBER}, )*{_NUMBER})\) rad, gripper ({_NUMBER}) m, "
+               rf"end effector \(({_NUMBER}), ({_NUMBER}), ({_NUMBER})\) m")
+    for m in re.finditer(pattern, body):
+        out[m.group(1)] = {
+            "joints": tuple(float(v) for v in m.group(2).split(", ")),
+            "gripper": (float(m.group(3)),),
+            "end_effector": (float(m.group(4)), float(m.group(5)), float(m.group(6))),
+        }
+    return out

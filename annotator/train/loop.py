@@ -20,6 +20,7 @@ from annotator.errors import ConfigError
 CHECKPOINT = "checkpoint.pt"
 LOG = "train_log.json"
 CHECKPOINT_FORMAT = "graphcot-annotator.train/1"
+ABLATIONS = ("", "graph", "cot")
 
 
 @dataclass(frozen=True)
@@ -63,8 +64,12 @@ class TrainOptions:
     # torch intra-op threads while training (restored afterwards): this model is so small that one
     # thread is fastest, and on a loaded machine more threads make each step several times slower.
     threads: int = 1
+    # Ablation of the paper's Table 2: "" (the full model), "graph" (no graph tokens) or "cot" (no CoT).
+    ablate: str = ""
 
     def check(self) -> None:
+        if self.ablate not in ABLATIONS:
+            raise ConfigError(f"train --ablate: '{self.ablate}' is not one of {', '.join(a for a in ABLATIONS if a)}")
         if self.steps < 1:
             raise ConfigError(f"train --steps: must be at least 1, got {self.steps}")
         if self.batch_size < 1:
@@ -145,6 +150,8 @@ def _train(opts: TrainOptions) -> TrainResult:
         d_model=opts.d_model,
         patch=opts.patch,
         max_text_tokens=ds_opts.max_prompt_tokens + opts.max_cot_tokens,
+        use_graph=opts.ablate != "graph",
+        use_cot=opts.ablate != "cot",
     )
     model = GraphCoTModel(mcfg)
     optim = torch.optim.AdamW(model.parameters(), lr=opts.lr, weight_decay=1e-4)

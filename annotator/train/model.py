@@ -41,6 +41,10 @@ class ModelConfig:
     # Longest text (instruction + CoT) the backbone embeds positions for.
     max_text_tokens: int = 256
     vocab_size: int = VOCAB_SIZE
+    # Ablations (``annotate train --ablate``): without the graph tokens (every node is padding), without
+    # the CoT (its loss is never applied and inference never generates one).
+    use_graph: bool = True
+    use_cot: bool = True
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -171,7 +175,8 @@ class GraphCoTModel(nn.Module):
         img = self.images(batch["images"])
         tpc = self.images.tokens_per_camera
         img_pad = ~batch["image_mask"].repeat_interleave(tpc, dim=1)
-        gr = self.graph(batch["node_pos"], batch["node_type"], batch["adj"], batch["node_mask"])
+        node_mask = batch["node_mask"] if self.cfg.use_graph else torch.zeros_like(batch["node_mask"])
+        gr = self.graph(batch["node_pos"], batch["node_type"], batch["adj"], node_mask)
         prompt = batch["prompt"]
         text = prompt if cot_in is None else torch.cat([prompt, cot_in], dim=1)
         if text.shape[1] > self.cfg.max_text_tokens:
@@ -180,7 +185,7 @@ class GraphCoTModel(nn.Module):
         seg = self.segment.weight
         x = torch.cat([img + seg[0], gr + seg[1], txt + seg[2]], dim=1)
         text_pad = text == 256  # PAD
-        pad = torch.cat([img_pad, ~batch["node_mask"], text_pad], dim=1)
+        pad = torch.cat([img_pad, ~node_mask, text_pad], dim=1)
         n_prefix = img.shape[1] + gr.shape[1] + prompt.shape[1]
         L = x.shape[1]
         # prefix: bidirectional; CoT: causal over itself, sees the whole prefix
@@ -221,6 +226,8 @@ class GraphCoTModel(nn.Module):
         target eps - A, mean over the non-padding steps.
         """
         A = batch["action"]
+        if not self.cfg.use_cot:
+            drop = torch.ones_like(drop)
         prefix = self.encode(batch, batch["cot_in"])
         noisy = tau[:, None, None] * A + (1 - tau[:, None, None]) * noise
         v = self.velocity(noisy, tau, batch["state"], prefix, ~drop)

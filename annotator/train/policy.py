@@ -76,9 +76,15 @@ class GraphCoTPolicy:
         )
         return cls(model, transform, flow_steps, ds["max_cot_tokens"], seed)
 
-    def reset(self) -> None:
-        """A new episode: the next step generates the CoT again."""
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode: the next step generates the CoT again (and the flow noise restarts from ``seed``)."""
         self.cot = None
+        self.cot_tokens = None
+        if seed is not None:
+            self.generator.manual_seed(seed)
+
+    def regenerate_cot(self) -> None:
+        """Generate the CoT again at the next step (hybrid inference: the subtask changed)."""
         self.cot_tokens = None
 
     @torch.no_grad()
@@ -99,11 +105,11 @@ class GraphCoTPolicy:
         node_pos / node_types / node_valid / edges and task (see ``observation_from_shard_row``)."""
         sample = self.transform({**observation, "cot_text": ""})
         batch = collate([sample])
-        first = self.cot_tokens is None
+        first = self.cot_tokens is None and self.model.cfg.use_cot
         if first:
             self.cot_tokens = self.generate_cot(batch)
             self.cot = self.tokenizer.decode(self.cot_tokens[1:])
-        cot_in = torch.tensor([self.cot_tokens]) if first else None
+        cot_in = torch.tensor([self.cot_tokens]) if first and self.cot_tokens is not None else None
         prefix = self.model.encode(batch, cot_in)
         use_cot = torch.tensor([first])
         cfg = self.model.cfg
