@@ -204,13 +204,82 @@ def train(
     cot_dropout: Annotated[float, typer.Option(help="CoT supervision dropout probability p")] = 0.5,
     workers: Annotated[int, typer.Option(help="DataLoader workers")] = 0,
     seed: Annotated[int, typer.Option(help="Seed")] = 0,
+    ablate: Annotated[str | None, typer.Option(help="Train without the 'graph' tokens or without the 'cot'")] = None,
+    max_cot_tokens: Annotated[int, typer.Option(help="CoT bytes learnt (and generated), from its start")] = 160,
+    open_loop: Annotated[bool, typer.Option(help="Print the open-loop metrics on the validation split")] = True,
 ) -> None:
-    """Train the small GraphCoT-style model on shards (CPU, minutes)."""
+    """Train the small GraphCoT-style model on shards (CPU, minutes); then the open-loop metrics."""
     from annotator.train.loop import TrainOptions, train_model
 
     result = train_model(TrainOptions(shards=shards, out=out, steps=steps, batch_size=batch_size,
-                                      cot_dropout=cot_dropout, workers=workers, seed=seed))
+                                      cot_dropout=cot_dropout, workers=workers, seed=seed, ablate=ablate or "",
+                                      max_cot_tokens=max_cot_tokens))
     typer.echo(result.render())
+    if open_loop:
+        _open_loop(shards, result.checkpoint, out / "open_loop.json", ablate or "full", seed)
+
+
+def _open_loop(shards: Path, checkpoint: Path, out: Path, name: str, seed: int) -> None:
+    from annotator.errors import WorkdirError
+    from annotator.eval.metrics import OpenLoopOptions, open_loop_metrics
+    from annotator.eval.report import render_open_loop
+    from annotator.workdir import atomic_write_json
+
+    try:
+        metrics = open_loop_metrics(OpenLoopOptions(shards=shards, checkpoint=checkpoint, seed=seed))
+    except WorkdirError as err:
+        typer.echo(f"open loop: skipped ({err})")
+        return
+    atomic_write_json(out, metrics)
+    typer.echo(f"open loop on the validation split ({out}):\n{render_open_loop({name: metrics})}")
+
+
+def _variants(values: list[str]) -> tuple[int, ...]:
+    from annotator.eval.env import EvalError
+
+    out: list[int] = []
+    for v in ",".join(values).replace(" ", ",").split(","):
+        if not v:
+            continue
+        if not v.isdigit():
+            raise EvalError(f"annotate eval: --variant '{v}': expected 1, 2 or 3")
+        out.append(int(v))
+    return tuple(dict.fromkeys(out))
+
+
+@app.command(name="eval")
+def eval_(
+    task: Annotated[str, typer.Option(help="food_preparation or outfit_selection")] = "food_preparation",
+    variant: Annotated[list[str] | None, typer.Option(help="Variants: --variant 1 2 3, --variant 1,2 or repeated")] = None,
+    more_variants: Annotated[list[str] | None, typer.Argument(hidden=True, help="(the rest of --variant V V ...)")] = None,
+    trials: Annotated[int, typer.Option(help="Trials per variant")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed: trial i has the scene of 'annotate sim --seed S' episode i")] = 0,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder (results.json)")] = Path("eval"),
+    policy: Annotated[str, typer.Option(help="checkpoint, scripted or hold")] = "checkpoint",
+    checkpoint: Annotated[Path | None, typer.Option(help="DIR/checkpoint.pt of 'annotate train'")] = None,
+    time_limit: Annotated[float, typer.Option(help="Simulated seconds per trial")] = 8.0,
+    cot_every: Annotated[int, typer.Option(help="Also regenerate the CoT every K steps (0: at subtask changes)")] = 0,
+    execute: Annotated[int, typer.Option(help="Actions of each chunk executed before asking again")] = 1,
+    resolution: Annotated[str | None, typer.Option(help="WIDTHxHEIGHT (default: the checkpoint's)")] = None,
+    pipeline: PipelineOpt | None = None,
+    open_loop: Annotated[bool, typer.Option(help="Open-loop metrics of --checkpoint on --shards instead")] = False,
+    shards: Annotated[Path | None, typer.Option(help="Shard folder (--open-loop)")] = None,
+) -> None:
+    """Closed-loop trials in the simulator, judged from its state; results.json and a table per variant."""
+    from annotator.eval.closed_loop import EvalOptions, run_eval
+    from annotator.eval.env import EvalError
+
+    if open_loop:
+        if checkpoint is None or shards is None:
+            raise EvalError("annotate eval --open-loop: give --checkpoint DIR/checkpoint.pt and --shards S")
+        _open_loop(shards, checkpoint, out / "open_loop.json", checkpoint.parent.name, seed)
+        return
+    variants = _variants([*(variant or []), *(more_variants or [])]) or (1, 2, 3)
+    opts = EvalOptions.parse(task=task, variants=variants, trials=trials, seed=seed, out=out,
+                             policy=policy, checkpoint=checkpoint, time_limit_s=time_limit, cot_every=cot_every,
+                             execute=execute, resolution=resolution, pipeline=pipeline,
+                             command=" ".join(["annotate", *sys.argv[1:]]))
+    typer.echo(run_eval(opts).render())
 
 
 @app.command()
