@@ -59,7 +59,6 @@ def _metrics(opts: OpenLoopOptions) -> dict[str, Any]:
     import torch
 
     from annotator.train.dataset import DatasetOptions, ShardDataset, collate
-    from annotator.train.model import integrate_flow
     from annotator.train.policy import GraphCoTPolicy
     from annotator.train.tokenizer import IGNORE
 
@@ -85,19 +84,12 @@ def _metrics(opts: OpenLoopOptions) -> dict[str, Any]:
             sums["hold"] += float((((hold - A) ** 2) * keep).sum())
             sums["n"] += float(keep.sum())
             noise = torch.randn(A.shape, generator=gen)
-            B = A.shape[0]
-            prefix = model.encode(batch, None)
-            off = torch.zeros(B, dtype=torch.bool)
-            pred = integrate_flow(lambda x, t: model.velocity(x, t, batch["state"], prefix, off), noise,
-                                  opts.flow_steps)
+            pred = _predict(model, batch, None, noise, opts.flow_steps)
             sums["mse"] += float((((pred - A) ** 2) * keep).sum())
             if use_cot:
-                prefix_c = model.encode(batch, batch["cot_in"])
-                on = torch.ones(B, dtype=torch.bool)
-                pred_c = integrate_flow(lambda x, t: model.velocity(x, t, batch["state"], prefix_c, on), noise,
-                                        opts.flow_steps)
+                pred_c = _predict(model, batch, batch["cot_in"], noise, opts.flow_steps)
                 sums["mse_cot"] += float((((pred_c - A) ** 2) * keep).sum())
-                logits = model.cot_logits(prefix_c)
+                logits = model.cot_logits(model.encode(batch, batch["cot_in"]))
                 tgt = batch["cot_tgt"]
                 mask = tgt != IGNORE
                 sums["tok_ok"] += float(((logits.argmax(-1) == tgt) & mask).sum())
@@ -118,6 +110,21 @@ def _metrics(opts: OpenLoopOptions) -> dict[str, Any]:
     out.update(_future_state(policy, rows, opts.future_rows) if use_cot else
                {"future_joint_mae_rad": None, "future_ee_error_m": None, "future_generated": 0, "future_parsed": 0})
     return out
+
+
+def _predict(model: Any, batch: dict[str, Any], cot_in: Any, noise: Any, steps: int) -> Any:
+    """The flow's chunk (normalised) without the CoT (``cot_in`` None) or conditioned on ``cot_in``."""
+    import torch
+
+    from annotator.train.model import integrate_flow
+
+    prefix = model.encode(batch, cot_in)
+    use = torch.full((noise.shape[0],), cot_in is not None, dtype=torch.bool)
+
+    def field(x: Any, tau: Any) -> Any:
+        return model.velocity(x, tau, batch["state"], prefix, use)
+
+    return integrate_flow(field, noise, steps)
 
 
 def _future_state(policy: Any, rows: list[dict[str, Any]], k: int) -> dict[str, Any]:
