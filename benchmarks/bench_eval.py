@@ -49,10 +49,10 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, default=None, help="keep the logs, work folder, shards and runs here")
     args = ap.parse_args()
 
+    from annotator.driver import RunOptions, run_pipeline
     from annotator.eval.closed_loop import EvalOptions, run_eval
     from annotator.eval.metrics import OpenLoopOptions, open_loop_metrics
     from annotator.eval.report import render_open_loop, render_table
-    from annotator.executors import RunOptions, run_pipeline
     from annotator.train.loop import TrainOptions, train_model
 
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_eval_"))

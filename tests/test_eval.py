@@ -191,7 +191,7 @@ def test_online_graph_places_objects_at_the_simulators_truth() -> None:
 def synth_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from _synthetic import make_work
 
-    from annotator.stages.shard import build_shards
+    from annotator.shards.builder import build_shards
 
     s = make_work(tmp_path_factory.mktemp("synth"), n_episodes=4, frames=40, row_group_rows=8)
     out = tmp_path_factory.mktemp("shards") / "S"
@@ -255,7 +255,7 @@ def test_train_cli_prints_the_open_loop_table_and_rejects_a_bad_ablation(synth_s
 
 @pytest.mark.slow
 def test_checkpoint_policy_runs_closed_loop_with_hybrid_cot(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    from annotator.stages.shard import build_shards
+    from annotator.shards.builder import build_shards
     from annotator.train.loop import TrainOptions, train_model
     from annotator.workdir import Workdir
 

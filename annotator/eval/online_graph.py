@@ -63,8 +63,9 @@ class OnlineGraphBuilder:
     def build(self, q: np.ndarray, depth_mm: np.ndarray, segmentation: np.ndarray, frame_index: int) -> LiveGraph:
         """The graph at joint state ``q`` ([robot] joints order) from the camera's depth and ids."""
         from annotator.perception.detectors import DetectorInput
-        from annotator.perception.frame_graph import frame_graph, gripper_states_from
+        from annotator.perception.grasp import gripper_states_from
         from annotator.perception.images import decode_depth
+        from annotator.perception.posegraph import frame_graph
 
         g = self.cfg.graph
         T = self.model.link_poses(np.asarray(q, dtype=np.float64)[None], self.links)
