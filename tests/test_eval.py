@@ -251,6 +251,19 @@ def test_train_cli_prints_the_open_loop_table_and_rejects_a_bad_ablation(synth_s
     bad = subprocess.run([*cmd, "--out", str(tmp_path / "b"), "--ablate", "vision"], capture_output=True, text=True,
                          env=env, timeout=120)
     assert bad.returncode == 2 and "--ablate" in bad.stderr and not (tmp_path / "b").exists()
+    # the same metrics on demand, from the checkpoint
+    ev = [sys.executable, "-m", "annotator.cli", "eval", "--out", str(tmp_path / "E")]
+    r = subprocess.run([*ev, "--open-loop", "--checkpoint", str(tmp_path / "g" / "checkpoint.pt"), "--shards",
+                        str(synth_shards)], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "E" / "open_loop.json").read_text()) == \
+        json.loads((tmp_path / "g" / "open_loop.json").read_text())
+    # a file that is not a checkpoint: one line, exit 2
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    r = subprocess.run([*ev, "--checkpoint", str(tmp_path / "junk.pt"), "--trials", "1"], capture_output=True,
+                       text=True, env=env, timeout=300)
+    assert r.returncode == 2 and "not a checkpoint of 'annotate train'" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.slow

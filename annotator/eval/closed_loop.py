@@ -94,6 +94,8 @@ class EvalOptions:
             if not m or not (16 <= int(m.group(1)) <= 1920 and 16 <= int(m.group(2)) <= 1440):
                 raise EvalError(f"annotate eval: --resolution '{resolution}': expected WIDTHxHEIGHT, e.g. 160x120")
             size = (int(m.group(1)), int(m.group(2)))
+        if Path(out).exists() and not Path(out).is_dir():
+            raise EvalError(f"annotate eval --out {out}: exists and is not a folder; give a folder for results.json")
         pipe = Path(pipeline) if pipeline is not None else ROOT / "pipelines" / f"sim_{task}.toml"
         if not pipe.is_file():
             raise EvalError(f"annotate eval --pipeline {pipe}: no such file; give the sim pipeline TOML")

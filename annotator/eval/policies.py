@@ -125,9 +125,17 @@ class CheckpointPolicy:
     needs_graph = True
 
     def __init__(self, checkpoint: Path, cot_every: int = 0, flow_steps: int = 10, execute: int = 1) -> None:
+        from annotator.errors import AnnotatorError
         from annotator.train.policy import GraphCoTPolicy
 
-        self.policy = GraphCoTPolicy.load(checkpoint, flow_steps=flow_steps)
+        try:
+            self.policy = GraphCoTPolicy.load(checkpoint, flow_steps=flow_steps)
+        except AnnotatorError:
+            raise
+        except Exception as err:  # not a torch file, or not one of ours
+            raise EvalError(f"{checkpoint}: not a checkpoint of 'annotate train' ({type(err).__name__}: {err}); "
+                            f"give DIR/checkpoint.pt") from err
+        self.checkpoint = Path(checkpoint)
         self.cameras = tuple(self.policy.transform.cameras)
         self.cot_every = cot_every
         self.execute = execute
@@ -144,6 +152,16 @@ class CheckpointPolicy:
         return next(iter(sizes)) if len(sizes) == 1 else None
 
     def reset(self, env: SimEnv, seed: int) -> None:
+        from annotator.sim.scene import CAMERAS
+
+        unknown = [c for c in self.cameras if c not in CAMERAS]
+        if unknown:
+            raise EvalError(f"{self.checkpoint}: the model takes camera '{unknown[0]}', which the simulator does "
+                            f"not have ({', '.join(CAMERAS)}); train on shards of simulated episodes")
+        joints = len(env.scene.joint_names)
+        if self.policy.model.cfg.joints != joints:
+            raise EvalError(f"{self.checkpoint}: the model acts on {self.policy.model.cfg.joints} joints, the "
+                            f"simulated robot has {joints}; train on shards of simulated episodes")
         self.policy.reset(seed)
         self.instruction = env.scene.task.instruction
         self._held = None
