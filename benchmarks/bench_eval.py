@@ -10,7 +10,7 @@
 The defaults are sized to finish in under 30 minutes on the 2-core development machine; every phase's
 wall time is printed (the budget the numbers came from).
 
-    .venv/bin/python benchmarks/bench_eval.py [--task food_preparation] [--episodes 3] [--steps 300]
+    .venv/bin/python benchmarks/bench_eval.py [--task food_preparation] [--episodes 3] [--steps 200]
         [--trials 4] [--time-limit 8] [--execute 3] [--resolution 160x120] [--keep DIR]
 """
 
@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3, help="simulated episodes per variant (training data)")
     ap.add_argument("--seconds", type=float, default=6.0, help="simulated seconds per episode")
     ap.add_argument("--resolution", default="160x120")
-    ap.add_argument("--steps", type=int, default=300, help="training steps per model")
+    ap.add_argument("--steps", type=int, default=200, help="training steps per model")
     ap.add_argument("--max-cot-tokens", type=int, default=160, help="CoT bytes learnt (train --max-cot-tokens)")
     ap.add_argument("--trials", type=int, default=4, help="closed-loop trials per variant and policy")
     ap.add_argument("--time-limit", type=float, default=8.0, help="simulated seconds per trial")
