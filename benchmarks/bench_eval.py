@@ -95,7 +95,8 @@ def main() -> None:
         opts = EvalOptions.parse(task=args.task, variants=(1, 2, 3), trials=args.trials, seed=args.eval_seed,
                                  out=root / "eval" / policy, policy=policy,
                                  checkpoint=checkpoints["full"] if policy == "checkpoint" else None,
-                                 time_limit_s=args.time_limit, resolution=args.resolution, execute=args.execute)
+                                 time_limit_s=args.time_limit, resolution=args.resolution, execute=args.execute,
+                                 command=" ".join([Path(sys.executable).name, *sys.argv]))
         tables.append(render_table(run_eval(opts)))
         phases[f"closed loop {policy}"] = time.perf_counter() - t0
     total = time.perf_counter() - t_all
