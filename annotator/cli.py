@@ -159,6 +159,23 @@ def shard(
 
 
 @app.command()
+def export(
+    shards: Annotated[Path, typer.Option("--shards", help="A shard folder (the --out of shard/run)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The dataset folder to write")],
+    format: Annotated[str, typer.Option("--format", help="lerobot")] = "lerobot",
+    version: Annotated[str, typer.Option("--version", help="LeRobot dataset version: v3.0 or v2.1")] = "v3.0",
+    video_codec: Annotated[str, typer.Option("--video-codec", help="av1 (LeRobot's default) or h264")] = "av1",
+    rename: Annotated[str | None, typer.Option(help="Camera names in the dataset, e.g. head=cam_high,...")] = None,
+    depth: Annotated[bool, typer.Option(help="Export depth as lossless uint16 features")] = True,
+) -> None:
+    """Export shards as a LeRobot dataset (videos, meta/, stats; graph and CoT as per-frame features)."""
+    from annotator.lerobot.export import ExportOptions, export_lerobot
+
+    opts = ExportOptions.parse(shards, out, format, version, video_codec, rename, depth)
+    typer.echo(export_lerobot(opts).render())
+
+
+@app.command()
 def calibrate(work: WorkOpt, episode: EpisodeOpt = None) -> None:
     """Calibration self-check: project each end effector into the head image, report pixel error."""
     from annotator.perception.calibration import calibration_report

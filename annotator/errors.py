@@ -75,3 +75,7 @@ class MissingExtraError(AnnotatorError):
         super().__init__(
             f"{purpose} needs the '{package}' package: pip install 'graphcot-annotator[{extra}]'"
         )
+
+
+class ExportError(AnnotatorError):
+    """A shard folder cannot be exported (or a LeRobot dataset read): missing, malformed, unsupported."""
