@@ -166,7 +166,7 @@ def export(
     version: Annotated[str, typer.Option("--version", help="LeRobot dataset version: v3.0 or v2.1")] = "v3.0",
     video_codec: Annotated[str, typer.Option("--video-codec", help="av1 (LeRobot's default) or h264")] = "av1",
     rename: Annotated[str | None, typer.Option(help="Camera names in the dataset, e.g. head=cam_high,...")] = None,
-    depth: Annotated[bool, typer.Option(help="Export depth as lossless uint16 features")] = True,
+    depth: Annotated[bool, typer.Option(help="Also export depth as lossless uint16 features (slow to train on)")] = False,
 ) -> None:
     """Export shards as a LeRobot dataset (videos, meta/, stats; graph and CoT as per-frame features)."""
     from annotator.lerobot.export import ExportOptions, export_lerobot

@@ -5,7 +5,7 @@ and, for a split log, the log-time window ``[start_ns, end_ns)`` the episode cov
 (the default) does not open the log: the log is one episode named after the file. ``"topic"`` starts an
 episode at each message of the marker topic; ``"gap"`` ends one where the reference camera's rgb topic
 is silent for longer than ``gap_s``. The ingest stage reads each plan's window; every later stage sees
-an ordinary episode.
+an ordinary episode. A LeRobot dataset folder is split by its own episodes (``sources.lerobot_source``).
 """
 
 from __future__ import annotations
@@ -48,6 +48,11 @@ def plan_episodes(log: Path, cfg: PipelineConfig) -> list[EpisodePlan]:
     require_log(log)
     stem = episode_id(log)
     ep = cfg.episodes
+    if log.is_dir():
+        from annotator.sources.lerobot_source import is_lerobot, lerobot_episodes
+
+        if is_lerobot(log):  # one of our episodes per LeRobot episode, whatever [episodes] says
+            return [EpisodePlan(log, eid, a, b) for eid, a, b in lerobot_episodes(log)]
     if ep.split == "none":
         return [EpisodePlan(log, stem)]
     from annotator.sources import normalize_topic, open_log, similar_topics

@@ -82,7 +82,8 @@ def check(root: Path, rows: list[dict], min_psnr: float, work: Path) -> bool:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     path, version = open_dataset(root, work)
-    info = json.loads((path / "meta" / "info.json").read_text())
+    info = json.loads((root / "meta" / "info.json").read_text())  # lerobot's converter drops our 'graphcot'
+
     fps = info["fps"]
     g = info["graphcot"]
     horizon = int(g["action"]["horizon"])

@@ -50,13 +50,15 @@ class ExportOptions:
     codec: str = "av1"
     # (shard camera, exported name) pairs; cameras not named keep their names.
     rename: tuple[tuple[str, str], ...] = ()
-    # Export depth as lossless uint16 ``depth.<camera>`` features (where the shards have depth).
-    depth: bool = True
+    # Export depth as lossless uint16 ``depth.<camera>`` features (where the shards have depth). Off by
+    # default: LeRobot reads every column of the H rows of a delta_timestamps window, so a 640x480 depth
+    # column makes each training sample ~H x 0.6 MB of Python lists (measured: 1.6 s per item at 160x120).
+    depth: bool = False
     robot_type: str = ""
 
     @staticmethod
     def parse(shards: Path, out: Path, fmt: str = "lerobot", version: str = "v3.0", codec: str = "av1",
-              rename: str | None = None, depth: bool = True) -> ExportOptions:
+              rename: str | None = None, depth: bool = False) -> ExportOptions:
         if fmt != "lerobot":
             raise ExportError(f"--format {fmt}: unknown export format; the one format is 'lerobot'")
         if version not in VERSIONS:

@@ -226,8 +226,19 @@ def remap_detections(dets: list[dict[str, Any]], where: np.ndarray) -> str:
         node = d.get("node")
         if isinstance(node, int) and 0 <= node < len(where):
             d["node"] = int(where[node])
-        out.append(d)
+        out.append(_finite(d))
     return json.dumps(out, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_plain)
+
+
+def _finite(o: Any) -> Any:
+    """NaN / inf (an invalid depth) as null: strict JSON."""
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    return o
 
 
 def _plain(o: Any) -> Any:

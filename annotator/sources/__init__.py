@@ -2,7 +2,7 @@
 
 ```
 with open_log(path) as log:
-    log.format                      # "mcap" | "rosbag1" | "rosbag2"
+    log.format                      # "mcap" | "rosbag1" | "rosbag2" | "lerobot"
     log.topics()                    # {"/joint_states": TopicInfo("sensor_msgs/msg/JointState", 900, ...)}
     log.metadata()                  # MCAP metadata records {name: {key: value}} ({} for bags)
     for m in log.messages(["/joint_states"]):   # log-time order, decoded rosbags objects
@@ -10,7 +10,9 @@ with open_log(path) as log:
 ```
 The format is told from the content, never the name: MCAP by its magic ``\\x89MCAP0\\r\\n``, a ROS 1
 bag by ``#ROSBAG V2.0``, a ROS 2 bag as a folder with ``metadata.yaml`` (a folder holding a single
-``.mcap`` and no metadata.yaml is read as that MCAP).
+``.mcap`` and no metadata.yaml is read as that MCAP), a LeRobot dataset (v2.x / v3.0) as a folder with a
+``meta/info.json`` that has a ``codebase_version`` (``sources.lerobot_source``: one episode per LeRobot
+episode).
 """
 
 from __future__ import annotations
@@ -61,6 +63,10 @@ def detect_format(path: Path) -> tuple[SourceFormat, Path]:
             f"{path}: no such file or folder; pass an MCAP file, a ROS 1 bag or a ROS 2 bag folder"
         )
     if path.is_dir():
+        from annotator.sources.lerobot_source import is_lerobot
+
+        if is_lerobot(path):
+            return "lerobot", path
         if (path / "metadata.yaml").is_file():
             return "rosbag2", path
         storages = sorted(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
@@ -71,7 +77,10 @@ def detect_format(path: Path) -> tuple[SourceFormat, Path]:
             raise LogError(
                 f"{path}: a ROS 2 bag folder without metadata.yaml; recreate it with 'ros2 bag reindex {path}'"
             )
-        raise LogError(f"{path}: a folder, but not a ROS 2 bag (no metadata.yaml, .db3 or .mcap inside)")
+        raise LogError(
+            f"{path}: a folder, but neither a ROS 2 bag (no metadata.yaml, .db3 or .mcap inside) nor a LeRobot "
+            "dataset (no meta/info.json)"
+        )
     if path.stat().st_size == 0:
         raise LogError(f"{path}: empty file (0 bytes); the recording wrote nothing - re-record it")
     head = _sniff(path)
@@ -97,6 +106,10 @@ def open_log(path: Path | str) -> LogSource:
         from annotator.sources.mcap_source import McapSource
 
         return McapSource(target)
+    if fmt == "lerobot":
+        from annotator.sources.lerobot_source import LeRobotSource
+
+        return LeRobotSource(target)
     from annotator.sources.bag_source import BagSource
 
     return BagSource(target, ros1=fmt == "rosbag1")

@@ -17,7 +17,7 @@ from typing import Any, Literal
 from annotator.errors import LogError
 from annotator.rosmsg import normalize_msgtype
 
-SourceFormat = Literal["mcap", "rosbag1", "rosbag2"]
+SourceFormat = Literal["mcap", "rosbag1", "rosbag2", "lerobot"]
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 

@@ -30,6 +30,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
 
     graph_dir = work.require(episode, "graph")
     align_dir = work.require(episode, "align")
+    cfg = _with_instruction(cfg, work, episode)
     frames_path = align_dir / artifacts.FRAMES_FILE
     inputs = load_inputs(episode, graph_dir / artifacts.GRAPH_FILE, frames_path, cfg)
     if inputs.n_frames == 0:
@@ -73,6 +74,23 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         **vlm_stats,
     }
     return stats
+
+
+def _with_instruction(cfg: PipelineConfig, work: Workdir, episode: str) -> PipelineConfig:
+    """``[cot] instruction``, else the episode metadata's (a LeRobot episode's task; what the shards'
+    ``task`` is too)."""
+    import dataclasses
+    import json
+
+    if cfg.cot.instruction:
+        return cfg
+    path = work.stage_dir(episode, "ingest") / artifacts.METADATA_FILE
+    try:
+        sim = json.loads(path.read_text(encoding="utf-8")).get("sim") or {}
+    except (OSError, json.JSONDecodeError):
+        return cfg
+    text = str(sim.get("instruction", "")) if isinstance(sim, dict) else ""
+    return dataclasses.replace(cfg, cot=dataclasses.replace(cfg.cot, instruction=text)) if text else cfg
 
 
 def _vlm(episode: str, cfg: PipelineConfig, work: Workdir, frames_path: Path, template: list[Any],
