@@ -28,6 +28,7 @@ import numpy as np
 
 from annotator.errors import ExportError
 from annotator.lerobot import features as F
+from annotator.lerobot.carry import Carry
 from annotator.lerobot.stats import ImageHistogram, flat_columns, vector_stats
 from annotator.lerobot.video import ENCODERS, VideoSpec, VideoWriter, decode_image
 from annotator.workdir import atomic_dir, dumps_json
@@ -95,6 +96,8 @@ class ExportReport:
     video_bytes: int
     seconds: float
     depth: list[str] = field(default_factory=list)
+    carried: list[str] = field(default_factory=list)
+    left_out: list[str] = field(default_factory=list)
 
     def render(self) -> str:
         cams = ", ".join(f"{k}<-{v}" if k != v else k for k, v in self.cameras.items())
@@ -105,9 +108,12 @@ class ExportReport:
             f"  gaps closed {self.gaps_closed} ({self.missing_frames} missing frames; timestamp = frame_index/fps, "
             f"true time in '{F.STAMP}')",
             f"  images repeated where the shards had none: {filled}",
-            f"  commands not in the shards (first frame of each episode, '{F.COMMAND_VALID}' false): "
+            f"  frames whose command is unknown or invalid ('{F.COMMAND_VALID}' false; the state stands in): "
             f"{self.commands_unknown}",
             f"  depth (lossless uint16 mm): {', '.join(self.depth) or 'none'}",
+            *([f"  kept from the source LeRobot dataset: {', '.join(self.carried)}"] if self.carried else []),
+            *([f"  source videos left out (not cameras of the pipeline): {', '.join(self.left_out)}"]
+              if self.left_out else []),
             f"  data {self.data_bytes / 1e6:.2f} MB  video {self.video_bytes / 1e6:.2f} MB",
         ])
 
@@ -201,7 +207,7 @@ def _depth(data: bytes | None, spec: dict[str, Any], where: str) -> np.ndarray:
     h, w = (int(v) for v in spec["shape"])
     if data is None:
         return np.zeros((h, w), dtype=np.uint16)
-    if spec.get("encoding") == "raw-u16le":
+    if spec.get("encoding") == F.S_DEPTH_RAW:
         a = np.frombuffer(data, dtype="<u2")
         if a.size != h * w:
             raise ExportError(f"{where}: a depth image of {a.size} pixels, expected {h}x{w}; rebuild the shards")
@@ -244,10 +250,13 @@ class _Exporter:
                 raise ExportError(f"{shards.root}: camera '{src}' has no JPEG/PNG images to encode as video")
         self.depth_cams = [n for n, c in self.cam_info.items() if opts.depth and c.get("depth")]
         self.slots = _slots(shards)
+        self.unknown = 0
+        self.carry = Carry.plan(shards.episodes, self.joints, list(self.cams))
         self.specs = {n: VideoSpec(opts.codec, self.fps, int(c["width"]), int(c["height"]))  # type: ignore[arg-type]
                       for n, c in self.cam_info.items()}
         self.features = F.features(self.joints, self.cam_info, self.slots,
-                                   {n: s.info() for n, s in self.specs.items()}, opts.depth)
+                                   {n: s.info() for n, s in self.specs.items()}, opts.depth,
+                                   self.carry.features)
         self.tasks: list[str] = [str(t) for t in info.get("tasks", [])]
 
     # -- one episode -------------------------------------------------------------------------
@@ -263,6 +272,9 @@ class _Exporter:
         frames = t[F.S_FRAME].to_numpy()
         stamps = t[F.S_STAMP].to_numpy()
         action, valid = F.per_frame_action(state, chunks, pads, frames)
+        carried = self.carry.columns(ep, stamps, where)
+        if self.carry.state_action:  # the source dataset's own values (the first frame's action included)
+            state, action, valid = carried.pop(F.STATE), carried.pop(F.ACTION), carried.pop(F.COMMAND_VALID)
         pos, mask, nval, edges, emask, maps = F.graph_columns(
             t[F.S_NODE_TYPES].to_pylist(), t[F.S_NODE_LABELS].to_pylist(), t[F.S_NODE_POS].to_pylist(),
             t[F.S_NODE_VALID].to_pylist(), t[F.S_EDGES].to_pylist(), self.slots)
@@ -280,6 +292,8 @@ class _Exporter:
             F.COT_JSON: pa.array(cot_json, pa.string()),
             F.FEASIBILITY: pa.array([F.feasibility_of(x) for x in cot_json], pa.string()),
         }
+        cols.update(carried)
+        self.unknown += int((~valid).sum())
         filled: dict[str, int] = {}
         hists: dict[str, ImageHistogram] = {}
         for name, src in self.cams.items():
@@ -508,4 +522,7 @@ def export_lerobot(opts: ExportOptions) -> ExportReport:
         video_bytes = sum(p.stat().st_size for p in (tmp / "videos").rglob("*.mp4"))
     filled = {n: sum(e.filled[n] for e in done) for n in ex.cams}
     return ExportReport(out, opts.version, opts.codec, ex.fps, len(done), frames, dict(ex.cams), gaps, missing, filled,
-                        len(done), data_bytes, video_bytes, time.monotonic() - t0, list(ex.depth_cams))
+                        ex.unknown, data_bytes, video_bytes,
+                        time.monotonic() - t0, list(ex.depth_cams),
+                        [*ex.carry.features, *((F.STATE, F.ACTION) if ex.carry.state_action else ())],
+                        list(ex.carry.left_out))

@@ -26,25 +26,28 @@ from typing import Any
 
 import numpy as np
 
-# The shard columns read here (docs/shards.md).
-S_EPISODE = "episode_index"
-S_FRAME = "frame_index"
-S_STAMP = "stamp_ns"
-S_TASK_INDEX = "task_index"
-S_STATE = "observation.state"
-S_ACTION = "action"
-S_ACTION_PAD = "action_is_pad"
-S_NODE_POS = "graph.node_positions"
-S_NODE_TYPES = "graph.node_types"
-S_NODE_LABELS = "graph.node_labels"
-S_NODE_VALID = "graph.node_valid"
-S_EDGES = "graph.edge_index"
-S_DETECTIONS = "detections"
-S_COT_TEXT = "cot.text"
-S_COT_JSON = "cot.json"
-S_IMAGE = "observation.images."
-S_DEPTH = "observation.depth."
-S_EXTRINSICS = "observation.extrinsics."
+from annotator.shards import columns as C
+
+# The shard columns read here (docs/shards.md; names from their one home, shards/columns.py).
+S_EPISODE = C.EPISODE_INDEX
+S_FRAME = C.FRAME_INDEX
+S_STAMP = C.STAMP_NS
+S_TASK_INDEX = C.TASK_INDEX
+S_STATE = C.OBSERVATION_STATE
+S_ACTION = C.ACTION
+S_ACTION_PAD = C.ACTION_IS_PAD
+S_NODE_POS = C.GRAPH_NODE_POSITIONS
+S_NODE_TYPES = C.GRAPH_NODE_TYPES
+S_NODE_LABELS = C.GRAPH_NODE_LABELS
+S_NODE_VALID = C.GRAPH_NODE_VALID
+S_EDGES = C.GRAPH_EDGE_INDEX
+S_DETECTIONS = C.DETECTIONS
+S_COT_TEXT = C.COT_TEXT
+S_COT_JSON = C.COT_JSON
+S_IMAGE = C.IMAGE_PREFIX
+S_DEPTH = C.DEPTH_PREFIX
+S_EXTRINSICS = C.EXTRINSICS_PREFIX
+S_DEPTH_RAW = C.DEPTH_RAW
 
 # LeRobot's columns.
 STATE = "observation.state"
@@ -130,6 +133,7 @@ def features(
     slots: GraphSlots,
     video_info: dict[str, dict[str, Any]],
     depth: bool,
+    extra: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """The ``features`` of ``info.json``. ``cameras``: exported name -> shard camera record (with
     ``width``, ``height``, ``depth``); ``video_info``: exported name -> the video ``info`` block."""
@@ -164,6 +168,7 @@ def features(
             f[DEPTH + name] = {"dtype": "uint16", "shape": [h, w], "names": ["height", "width"]}
         f[EXTRINSICS + name] = {"dtype": "float64", "shape": [4, 4], "names": ["row", "col"]}
         f[IMAGE_MISSING + name] = {"dtype": "bool", "shape": one, "names": None}
+    f.update(extra or {})  # a source LeRobot dataset's own features (carry.py)
     for key in DEFAULT_KEYS:
         f[key] = {"dtype": "float32" if key == TIMESTAMP else "int64", "shape": one, "names": None}
     return f

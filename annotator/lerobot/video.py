@@ -35,8 +35,9 @@ PIX_FMT = "yuv420p"
 
 
 def _av() -> Any:
-    # SVT-AV1 prints its configuration to stderr at every stream start unless told to keep to warnings.
-    os.environ.setdefault("SVT_LOG", "2")
+    # SVT-AV1 prints its configuration (and a thread-priority warning) to stderr at every stream start
+    # unless told to keep to errors.
+    os.environ.setdefault("SVT_LOG", "1")
     try:
         import av
     except ImportError as err:  # pragma: no cover - av is a core dependency
