@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import ROOT, pipeline_text
 
+from annotator.lerobot.video import psnr
 from annotator.shards import columns as C
 
 PIPELINE2 = ROOT / "pipelines" / "lerobot_sim_food_preparation.toml"
@@ -116,8 +117,13 @@ def test_v21_reads_like_v30(first_pass: tuple[Path, Path], tmp_path: Path) -> No
         assert a.topics() == b.topics()
         for x, y in zip(a.messages(topics), b.messages(topics), strict=True):
             assert (x.topic, x.log_time_ns) == (y.topic, y.log_time_ns)
-            assert np.array_equal(np.asarray(getattr(x.msg, "data", x.msg.position)),
-                                  np.asarray(getattr(y.msg, "data", y.msg.position)))
+            if x.topic == "/action":
+                assert np.array_equal(x.msg.position, y.msg.position)
+            elif x.topic.startswith("/depth"):
+                assert bytes(x.msg.data) == bytes(y.msg.data)
+            else:  # one mp4 for all episodes vs one per episode: other GOPs, the same frames within the codec
+                img = (np.asarray(m.msg.data).reshape(m.msg.height, m.msg.width, 3) for m in (x, y))
+                assert psnr(*img) > 40
 
 
 @pytest.mark.slow
@@ -143,7 +149,7 @@ def test_round_trip_gives_the_same_graph_and_cot(first_pass: tuple[Path, Path], 
         for col in exact:
             assert r[col] == q[col], (col, r[C.INDEX])
         # FK of the float32 state the shards (and LeRobot) store, not the first pass's float64 one
-        assert np.abs(np.array(r[C.GRAPH_NODE_POSITIONS]) - np.array(q[C.GRAPH_NODE_POSITIONS])).max() < 1e-5
+        np.testing.assert_allclose(r[C.GRAPH_NODE_POSITIONS], q[C.GRAPH_NODE_POSITIONS], rtol=0, atol=1e-5)
         assert close([(d["label"], d["bbox"], d["valid"]) for d in r[C.DETECTIONS]],
                      [(d["label"], d["bbox"], d["valid"]) for d in q[C.DETECTIONS]])
         assert close(json.loads(r[C.COT_JSON]), json.loads(q[C.COT_JSON]))
@@ -159,5 +165,5 @@ def test_round_trip_gives_the_same_graph_and_cot(first_pass: tuple[Path, Path], 
     for col in ("next.reward", "observation.state", "action", "command_valid", "stamp_ns", "graph.node_mask",
                 "graph.edge_index", "cot.feasibility", "depth.head"):
         assert d1[col].to_pylist() == d2[col].to_pylist(), col
-    assert np.abs(np.array(d1["graph.node_positions"].to_pylist())
-                  - np.array(d2["graph.node_positions"].to_pylist())).max() < 1e-5
+    np.testing.assert_allclose(np.array(d1["graph.node_positions"].to_pylist(), dtype=np.float64),
+                               np.array(d2["graph.node_positions"].to_pylist(), dtype=np.float64), rtol=0, atol=1e-5)
