@@ -86,5 +86,10 @@ test-latest:
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
+# The real lerobot (its own venv, .venv-lerobot; ~2 min 15 s to build once) loads our v3.0 and v2.1 exports.
+.PHONY: check-lerobot
+check-lerobot: $(STAMP)
+	ANNOTATE=$(BIN)/annotate bash tools/check_lerobot.sh
+
 clean:
 	rm -rf demo_out .pytest_cache .mypy_cache .ruff_cache $(LATEST_VENV)
