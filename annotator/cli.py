@@ -112,7 +112,7 @@ def inspect(
 
 @app.command()
 def ingest(
-    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags or ROS 2 bag folders")],
+    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags, ROS 2 bag folders or LeRobot dataset folders")],
     pipeline: PipelineOpt,
     work: WorkOpt,
 ) -> None:
@@ -301,7 +301,7 @@ def eval_(
 
 @app.command()
 def run(
-    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags or ROS 2 bag folders")],
+    logs: Annotated[list[Path], typer.Argument(help="MCAP files, ROS 1 bags, ROS 2 bag folders or LeRobot dataset folders")],
     pipeline: PipelineOpt,
     work: WorkOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="The shard folder")],

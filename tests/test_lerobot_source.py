@@ -167,3 +167,26 @@ def test_round_trip_gives_the_same_graph_and_cot(first_pass: tuple[Path, Path], 
         assert d1[col].to_pylist() == d2[col].to_pylist(), col
     np.testing.assert_allclose(np.array(d1["graph.node_positions"].to_pylist(), dtype=np.float64),
                                np.array(d2["graph.node_positions"].to_pylist(), dtype=np.float64), rtol=0, atol=1e-5)
+
+
+def test_broken_datasets_are_one_line_errors(first_pass: tuple[Path, Path], tmp_path: Path) -> None:
+    import shutil
+
+    _, e1 = first_pass
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def ingest(d: Path) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "annotator.cli", "ingest", str(d), "--pipeline", str(PIPELINE2),
+                               "--work", str(tmp_path / f"w_{d.name}")], capture_output=True, text=True, env=env)
+
+    old = tmp_path / "old"
+    shutil.copytree(e1, old)
+    info = json.loads((old / "meta" / "info.json").read_text())
+    (old / "meta" / "info.json").write_text(json.dumps({**info, "codebase_version": "v1.6"}))
+    res = ingest(old)
+    assert res.returncode == 2 and "version 'v1.6'" in res.stderr and len(res.stderr.splitlines()) == 1
+    novideo = tmp_path / "novideo"
+    shutil.copytree(e1, novideo)
+    (novideo / "videos" / "observation.images.head" / "chunk-000" / "file-000.mp4").unlink()
+    res = ingest(novideo)
+    assert res.returncode == 2 and "file-000.mp4" in res.stderr and len(res.stderr.splitlines()) == 1, res.stderr

@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from annotator.errors import ExportError, MissingExtraError
+from annotator.errors import ExportError, LogError, MissingExtraError
 
 VideoCodec = Literal["av1", "h264"]
 
@@ -139,7 +139,7 @@ def video_frames(path: Path, start_s: float, end_s: float, fps: int) -> Iterator
     try:
         container = av.open(str(path))
     except (OSError, av.error.FFmpegError) as err:
-        raise ExportError(f"{path}: not a readable video ({err}); the dataset is damaged") from err
+        raise LogError(f"{path}: not a readable video ({err}); the LeRobot dataset is damaged") from err
     with container:
         stream = container.streams.video[0]
         if start_s > 0 and stream.time_base is not None:
