@@ -156,6 +156,11 @@ def test_v21_layout_h264_and_rename(shards: Path, tmp_path: Path) -> None:
             assert s.codec_context.name == "h264"
             # lerobot's v2.1 -> v3.0 converter offsets episodes by each file's duration
             assert abs(float(s.duration * s.time_base) - e["length"] / 30) < 1e-6
+    first = [r for r in rows(shards) if r[C.EPISODE_INDEX] == 0]
+    frames = list(decode_video(out / "videos/chunk-000/observation.images.cam_high/episode_000000.mp4"))
+    assert len(frames) == len(first)
+    assert min(psnr(img, decode_image(r[C.image_column("head")], "test"))
+               for (_, img), r in zip(frames, first, strict=True) if r[C.image_column("head")]) >= 35.0
 
 
 @pytest.mark.parametrize("args,needle", [
