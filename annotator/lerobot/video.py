@@ -5,8 +5,10 @@ we encode the same way (``--video-codec h264`` for players and old decoders). On
 the row's position in the file at a time base of ``1/fps``: LeRobot looks a frame up at
 ``from_timestamp + timestamp`` and needs the nearest pts within 1e-4 s.
 
-Determinism: SVT-AV1 and x264 give byte-identical streams for the same frames and options on one
-machine (tested); the mp4 muxer writes no creation time (``fflags=+bitexact``).
+Determinism: SVT-AV1 gives byte-identical streams for the same frames and options whatever its thread
+count (measured: lp=1, 4 and the default); x264's output depends on its thread count, so it is fixed
+(``H264_THREADS``) instead of following the machine's cores. The mp4 muxer writes no creation time
+(``fflags=+bitexact``).
 
 Quality: the default CRFs were chosen so that every decoded frame is >= 35 dB PSNR against the shard's
 JPEG (tests/test_lerobot_export.py); the ceiling set by yuv420p and the RGB<->YUV conversion is ~40 dB.
@@ -32,6 +34,7 @@ ENCODERS: dict[str, tuple[str, dict[str, str]]] = {
     "h264": ("libx264", {"g": "2", "crf": "14", "preset": "medium"}),
 }
 PIX_FMT = "yuv420p"
+H264_THREADS = 4
 
 
 def _av() -> Any:
@@ -97,6 +100,8 @@ class VideoWriter:
         self._c = av.open(str(self.path), "w", format="mp4", options={"fflags": "+bitexact"})
         self._s = self._c.add_stream(name, rate=spec.fps, options=dict(opts))
         self._s.width, self._s.height, self._s.pix_fmt = spec.width, spec.height, PIX_FMT
+        if spec.codec == "h264":  # x264's output depends on its thread count: fix it, not the machine's cores
+            self._s.codec_context.thread_count = H264_THREADS
         self.frames = 0
 
     def add(self, rgb: np.ndarray) -> None:
