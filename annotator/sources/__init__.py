@@ -78,7 +78,7 @@ def detect_format(path: Path) -> tuple[SourceFormat, Path]:
                 f"{path}: a ROS 2 bag folder without metadata.yaml; recreate it with 'ros2 bag reindex {path}'"
             )
         raise LogError(
-            f"{path}: a folder, but neither a ROS 2 bag (no metadata.yaml, .db3 or .mcap inside) nor a LeRobot "
+            f"{path}: a folder, but not a ROS 2 bag (no metadata.yaml, .db3 or .mcap inside) nor a LeRobot "
             "dataset (no meta/info.json)"
         )
     if path.stat().st_size == 0:
