@@ -25,8 +25,13 @@ from annotator.shards import columns as C
 
 def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "annotator.cli", *map(str, args)], capture_output=True, text=True,
-                          env=env, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "annotator.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +66,21 @@ def test_v30_layout_meta_and_clock(shards: Path, v3: Path) -> None:
     assert info["codebase_version"] == "v3.0" and info["fps"] == 30 and info["total_frames"] == len(src)
     assert (v3 / "meta" / "tasks.parquet").is_file() and (v3 / "meta" / "stats.json").is_file()
     feats = info["features"]
-    for key in ("observation.state", "action", "observation.images.head", "timestamp", "frame_index", "index",
-                "episode_index", "task_index", F.STAMP, F.NODE_POS, F.NODE_MASK, F.COT_TEXT, F.FEASIBILITY):
+    for key in (
+        "observation.state",
+        "action",
+        "observation.images.head",
+        "timestamp",
+        "frame_index",
+        "index",
+        "episode_index",
+        "task_index",
+        F.STAMP,
+        F.NODE_POS,
+        F.NODE_MASK,
+        F.COT_TEXT,
+        F.FEASIBILITY,
+    ):
         assert key in feats, key
     assert feats["observation.images.head"]["info"]["video.codec"] == "av1"
     # nothing of ours looks like a policy input to lerobot (every observation* key is a STATE there)
@@ -125,8 +143,11 @@ def test_every_video_frame_is_35_db_or_better(shards: Path, v3: Path) -> None:
         frames = list(decode_video(mp4))
         assert len(frames) == len(src)
         assert all(abs(t - k / 30) < 1e-4 for k, (t, _) in enumerate(frames))  # pts = row / fps
-        worst = min(psnr(img, decode_image(r[C.image_column(cam)], "test"))
-                    for (_, img), r in zip(frames, src, strict=True) if r[C.image_column(cam)] is not None)
+        worst = min(
+            psnr(img, decode_image(r[C.image_column(cam)], "test"))
+            for (_, img), r in zip(frames, src, strict=True)
+            if r[C.image_column(cam)] is not None
+        )
         assert worst >= 35.0, worst
 
 
@@ -138,12 +159,26 @@ def test_rerun_is_byte_identical(shards: Path, v3: Path, tmp_path: Path) -> None
 
 def test_v21_layout_h264_and_rename(shards: Path, tmp_path: Path) -> None:
     out = tmp_path / "v21"
-    res = cli("export", "--shards", shards, "--version", "v2.1", "--video-codec", "h264", "--rename",
-              "head=cam_high", "--out", out)
+    res = cli(
+        "export",
+        "--shards",
+        shards,
+        "--version",
+        "v2.1",
+        "--video-codec",
+        "h264",
+        "--rename",
+        "head=cam_high",
+        "--out",
+        out,
+    )
     assert res.returncode == 0, res.stderr
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v2.1" and info["total_videos"] == 3 and info["total_chunks"] == 1
-    assert "observation.images.cam_high" in info["features"] and "observation.images.head" not in info["features"]
+    assert (
+        "observation.images.cam_high" in info["features"]
+        and "observation.images.head" not in info["features"]
+    )
     eps = [json.loads(x) for x in (out / "meta" / "episodes.jsonl").read_text().splitlines()]
     assert (out / "meta" / "tasks.jsonl").is_file() and (out / "meta" / "episodes_stats.jsonl").is_file()
     import av
@@ -159,20 +194,31 @@ def test_v21_layout_h264_and_rename(shards: Path, tmp_path: Path) -> None:
     first = [r for r in rows(shards) if r[C.EPISODE_INDEX] == 0]
     frames = list(decode_video(out / "videos/chunk-000/observation.images.cam_high/episode_000000.mp4"))
     assert len(frames) == len(first)
-    assert min(psnr(img, decode_image(r[C.image_column("head")], "test"))
-               for (_, img), r in zip(frames, first, strict=True) if r[C.image_column("head")]) >= 35.0
+    assert (
+        min(
+            psnr(img, decode_image(r[C.image_column("head")], "test"))
+            for (_, img), r in zip(frames, first, strict=True)
+            if r[C.image_column("head")]
+        )
+        >= 35.0
+    )
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--rename", "nope=x"], "no camera 'nope'"),
-    (["--rename", "head"], "expected CAMERA=NEW_NAME"),
-    (["--version", "v9"], "expected v3.0 or v2.1"),
-    (["--video-codec", "vp9"], "--video-codec vp9"),
-    (["--format", "rlds"], "unknown export format"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--rename", "nope=x"], "no camera 'nope'"),
+        (["--rename", "head"], "expected CAMERA=NEW_NAME"),
+        (["--version", "v9"], "expected v3.0 or v2.1"),
+        (["--video-codec", "vp9"], "--video-codec vp9"),
+        (["--format", "rlds"], "unknown export format"),
+    ],
+)
 def test_bad_options_are_one_line_exit_2(shards: Path, tmp_path: Path, args: list[str], needle: str) -> None:
     res = cli("export", "--shards", shards, "--out", tmp_path / "x", *args)
-    assert res.returncode == 2 and needle in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert res.returncode == 2 and needle in res.stderr and len(res.stderr.strip().splitlines()) == 1, (
+        res.stderr
+    )
     assert not (tmp_path / "x").exists() and not list(tmp_path.glob(".x.tmp-*"))
 
 

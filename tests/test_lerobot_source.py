@@ -26,8 +26,13 @@ NUM = re.compile(r"-?\d+\.\d+")
 
 def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    res = subprocess.run([sys.executable, "-m", "annotator.cli", *map(str, args)], capture_output=True, text=True,
-                         env=env, cwd=ROOT)
+    res = subprocess.run(
+        [sys.executable, "-m", "annotator.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     return res
 
@@ -96,9 +101,12 @@ def test_streams_of_an_export(first_pass: tuple[Path, Path], tmp_path: Path) -> 
     states = [m.msg for m in msgs if m.topic == "/observation.state"]
     assert list(states[0].name) == list(cfg.robot.joints)  # the feature's names are the joint names
     assert [int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec) for m in states] == [
-        r[C.STAMP_NS] for r in rows]  # header stamps: the export's true time
-    assert np.array_equal(np.array([m.position for m in states], dtype=np.float32),
-                          np.array([r[C.OBSERVATION_STATE] for r in rows], dtype=np.float32))
+        r[C.STAMP_NS] for r in rows
+    ]  # header stamps: the export's true time
+    assert np.array_equal(
+        np.array([m.position for m in states], dtype=np.float32),
+        np.array([r[C.OBSERVATION_STATE] for r in rows], dtype=np.float32),
+    )
     depth = [m.msg for m in msgs if m.topic == "/depth.head"]
     for m, r in zip(depth, rows, strict=True):
         if r[C.depth_column("head")] is not None:
@@ -138,20 +146,37 @@ def test_round_trip_gives_the_same_graph_and_cot(first_pass: tuple[Path, Path], 
     add_foreign_feature(e1)
     assert write_detections(e1, "head", tmp_path / "detections.jsonl") == len(shard_rows(s1))
     p2 = tmp_path / "p2.toml"
-    p2.write_text(PIPELINE2.read_text().replace('urdf = "../', f'urdf = "{ROOT}/').replace(
-        'detections_file = "detections.jsonl"', f'detections_file = "{tmp_path / "detections.jsonl"}"'))
+    p2.write_text(
+        PIPELINE2.read_text()
+        .replace('urdf = "../', f'urdf = "{ROOT}/')
+        .replace(
+            'detections_file = "detections.jsonl"', f'detections_file = "{tmp_path / "detections.jsonl"}"'
+        )
+    )
     cli("run", e1, "--pipeline", p2, "--work", tmp_path / "w2", "--out", tmp_path / "s2")
     a, b = shard_rows(s1), shard_rows(tmp_path / "s2")
     assert len(a) == len(b)
-    exact = (C.FRAME_INDEX, C.STAMP_NS, C.TASK, C.OBSERVATION_STATE, C.ACTION, C.ACTION_IS_PAD, C.GRAPH_NODE_TYPES,
-             C.GRAPH_NODE_LABELS, C.GRAPH_NODE_VALID, C.GRAPH_EDGE_INDEX)
+    exact = (
+        C.FRAME_INDEX,
+        C.STAMP_NS,
+        C.TASK,
+        C.OBSERVATION_STATE,
+        C.ACTION,
+        C.ACTION_IS_PAD,
+        C.GRAPH_NODE_TYPES,
+        C.GRAPH_NODE_LABELS,
+        C.GRAPH_NODE_VALID,
+        C.GRAPH_EDGE_INDEX,
+    )
     for r, q in zip(a, b, strict=True):
         for col in exact:
             assert r[col] == q[col], (col, r[C.INDEX])
         # FK of the float32 state the shards (and LeRobot) store, not the first pass's float64 one
         np.testing.assert_allclose(r[C.GRAPH_NODE_POSITIONS], q[C.GRAPH_NODE_POSITIONS], rtol=0, atol=1e-5)
-        assert close([(d["label"], d["bbox"], d["valid"]) for d in r[C.DETECTIONS]],
-                     [(d["label"], d["bbox"], d["valid"]) for d in q[C.DETECTIONS]])
+        assert close(
+            [(d["label"], d["bbox"], d["valid"]) for d in r[C.DETECTIONS]],
+            [(d["label"], d["bbox"], d["valid"]) for d in q[C.DETECTIONS]],
+        )
         assert close(json.loads(r[C.COT_JSON]), json.loads(q[C.COT_JSON]))
         assert same_text(r[C.COT_TEXT], q[C.COT_TEXT]), r[C.INDEX]
     same = sum(r[C.COT_TEXT] == q[C.COT_TEXT] for r, q in zip(a, b, strict=True))
@@ -162,11 +187,24 @@ def test_round_trip_gives_the_same_graph_and_cot(first_pass: tuple[Path, Path], 
     d2 = pq.read_table(tmp_path / "e2" / "data" / "chunk-000" / "file-000.parquet")
     info2 = json.loads((tmp_path / "e2" / "meta" / "info.json").read_text())
     assert set(json.loads((e1 / "meta" / "info.json").read_text())["features"]) == set(info2["features"])
-    for col in ("next.reward", "observation.state", "action", "command_valid", "stamp_ns", "graph.node_mask",
-                "graph.edge_index", "cot.feasibility", "depth.head"):
+    for col in (
+        "next.reward",
+        "observation.state",
+        "action",
+        "command_valid",
+        "stamp_ns",
+        "graph.node_mask",
+        "graph.edge_index",
+        "cot.feasibility",
+        "depth.head",
+    ):
         assert d1[col].to_pylist() == d2[col].to_pylist(), col
-    np.testing.assert_allclose(np.array(d1["graph.node_positions"].to_pylist(), dtype=np.float64),
-                               np.array(d2["graph.node_positions"].to_pylist(), dtype=np.float64), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(
+        np.array(d1["graph.node_positions"].to_pylist(), dtype=np.float64),
+        np.array(d2["graph.node_positions"].to_pylist(), dtype=np.float64),
+        rtol=0,
+        atol=1e-5,
+    )
 
 
 def test_broken_datasets_are_one_line_errors(first_pass: tuple[Path, Path], tmp_path: Path) -> None:
@@ -176,8 +214,22 @@ def test_broken_datasets_are_one_line_errors(first_pass: tuple[Path, Path], tmp_
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
 
     def ingest(d: Path) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "annotator.cli", "ingest", str(d), "--pipeline", str(PIPELINE2),
-                               "--work", str(tmp_path / f"w_{d.name}")], capture_output=True, text=True, env=env)
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "annotator.cli",
+                "ingest",
+                str(d),
+                "--pipeline",
+                str(PIPELINE2),
+                "--work",
+                str(tmp_path / f"w_{d.name}"),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
 
     old = tmp_path / "old"
     shutil.copytree(e1, old)
@@ -189,4 +241,6 @@ def test_broken_datasets_are_one_line_errors(first_pass: tuple[Path, Path], tmp_
     shutil.copytree(e1, novideo)
     (novideo / "videos" / "observation.images.head" / "chunk-000" / "file-000.mp4").unlink()
     res = ingest(novideo)
-    assert res.returncode == 2 and "file-000.mp4" in res.stderr and len(res.stderr.splitlines()) == 1, res.stderr
+    assert res.returncode == 2 and "file-000.mp4" in res.stderr and len(res.stderr.splitlines()) == 1, (
+        res.stderr
+    )

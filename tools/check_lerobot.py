@@ -67,13 +67,21 @@ def open_dataset(root: Path, work: Path) -> tuple[Path, str]:
     copy = work / f"{root.name}_v21"
     shutil.copytree(root, copy)
     t0 = time.monotonic()
-    cmd = [sys.executable, "-m", "lerobot.scripts.convert_dataset_v21_to_v30", "--repo-id=local/check",
-           f"--root={copy}", "--push-to-hub=false"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lerobot.scripts.convert_dataset_v21_to_v30",
+        "--repo-id=local/check",
+        f"--root={copy}",
+        "--push-to-hub=false",
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode:
         print(res.stdout[-3000:], res.stderr[-3000:])
         raise SystemExit(f"FAIL {root}: lerobot's v2.1 -> v3.0 converter failed")
-    print(f"  {root}: v2.1 converted by lerobot's convert_dataset_v21_to_v30 in {time.monotonic() - t0:.1f} s")
+    print(
+        f"  {root}: v2.1 converted by lerobot's convert_dataset_v21_to_v30 in {time.monotonic() - t0:.1f} s"
+    )
     return copy, version
 
 
@@ -90,9 +98,13 @@ def check(root: Path, rows: list[dict], min_psnr: float, work: Path) -> bool:
     slots = {(s["type"], s["label"], s["repeat"]): i for i, s in enumerate(g["graph"]["slots"])}
     cams = g["cameras"]
     t0 = time.monotonic()
-    ds = LeRobotDataset("local/check", root=path, delta_timestamps={"action": [k / fps for k in range(1, horizon + 1)]})
-    print(f"  {root} ({version}): {ds.num_episodes} episodes, {len(ds)} frames, fps {ds.fps}, "
-          f"camera keys {ds.meta.camera_keys}")
+    ds = LeRobotDataset(
+        "local/check", root=path, delta_timestamps={"action": [k / fps for k in range(1, horizon + 1)]}
+    )
+    print(
+        f"  {root} ({version}): {ds.num_episodes} episodes, {len(ds)} frames, fps {ds.fps}, "
+        f"camera keys {ds.meta.camera_keys}"
+    )
     if len(ds) != len(rows):
         print(f"FAIL: {len(ds)} frames, the shards have {len(rows)}")
         return False
@@ -104,22 +116,31 @@ def check(root: Path, rows: list[dict], min_psnr: float, work: Path) -> bool:
         by_ep.setdefault(r["episode_index"], []).append(r["frame_index"])
     for i in range(len(ds)):
         item, row = ds[i], rows[i]
-        where = f"frame {i} (episode {item['episode_index'].item()}, frame_index {item['frame_index'].item()})"
-        if not torch.equal(item["observation.state"], torch.tensor(row["observation.state"], dtype=torch.float32)):
+        where = (
+            f"frame {i} (episode {item['episode_index'].item()}, frame_index {item['frame_index'].item()})"
+        )
+        if not torch.equal(
+            item["observation.state"], torch.tensor(row["observation.state"], dtype=torch.float32)
+        ):
             bad.append(f"{where}: observation.state differs")
         abs_t = abs(float(item["timestamp"]) - item["frame_index"].item() / fps)
         if abs_t > 1e-4 or item["index"].item() != i:
             bad.append(f"{where}: timestamp/index off")
-        if item["stamp_ns"].item() != row["stamp_ns"] or item["source_frame_index"].item() != row["frame_index"]:
+        if (
+            item["stamp_ns"].item() != row["stamp_ns"]
+            or item["source_frame_index"].item() != row["frame_index"]
+        ):
             bad.append(f"{where}: stamp_ns / source_frame_index differ")
         # the action window t+1..t+H, unless a frame left out of the shards falls in it
         fr = by_ep[row["episode_index"]]
         k = item["frame_index"].item()
-        window = fr[k: k + horizon + 1]
+        window = fr[k : k + horizon + 1]
         if all(b - a == 1 for a, b in zip(window, window[1:], strict=False)):
             ours = torch.tensor(row["action"], dtype=torch.float32)
             if not torch.equal(item["action"], ours):
-                bad.append(f"{where}: action chunk differs (max {float((item['action'] - ours).abs().max()):.3g})")
+                bad.append(
+                    f"{where}: action chunk differs (max {float((item['action'] - ours).abs().max()):.3g})"
+                )
             chunk_exact += 1
         else:
             chunk_skipped += 1
@@ -128,7 +149,9 @@ def check(root: Path, rows: list[dict], min_psnr: float, work: Path) -> bool:
         where_slots = [slots[k] for k in frame_keys(row["graph.node_types"], row["graph.node_labels"])]
         if int(mask.sum()) != len(where_slots) or not all(bool(mask[s]) for s in where_slots):
             bad.append(f"{where}: graph.node_mask differs")
-        elif not torch.equal(pos[where_slots], torch.tensor(row["graph.node_positions"], dtype=torch.float32)):
+        elif not torch.equal(
+            pos[where_slots], torch.tensor(row["graph.node_positions"], dtype=torch.float32)
+        ):
             bad.append(f"{where}: graph.node_positions differ")
         elif [bool(item["graph.node_valid"][s]) for s in where_slots] != list(row["graph.node_valid"]):
             bad.append(f"{where}: graph.node_valid differs")
@@ -159,11 +182,15 @@ def check(root: Path, rows: list[dict], min_psnr: float, work: Path) -> bool:
         if len(bad) > 20:
             break
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4, shuffle=False)))
-    print(f"    DataLoader batch: action {tuple(batch['action'].shape)}, graph.node_positions "
-          f"{tuple(batch['graph.node_positions'].shape)}, cot.text: list of {len(batch['cot.text'])} str")
-    print(f"    every frame iterated in {time.monotonic() - t0:.1f} s; video PSNR min {worst:.2f} dB; "
-          f"action chunks equal on {chunk_exact} frames ({chunk_skipped} windows cross a frame left out of the "
-          f"shards, not compared)")
+    print(
+        f"    DataLoader batch: action {tuple(batch['action'].shape)}, graph.node_positions "
+        f"{tuple(batch['graph.node_positions'].shape)}, cot.text: list of {len(batch['cot.text'])} str"
+    )
+    print(
+        f"    every frame iterated in {time.monotonic() - t0:.1f} s; video PSNR min {worst:.2f} dB; "
+        f"action chunks equal on {chunk_exact} frames ({chunk_skipped} windows cross a frame left out of the "
+        f"shards, not compared)"
+    )
     for b in bad[:20]:
         print("    FAIL", b)
     return not bad
@@ -177,7 +204,9 @@ def main() -> int:
     args = ap.parse_args()
     import lerobot
 
-    print(f"lerobot {lerobot.__version__ if hasattr(lerobot, '__version__') else '?'} from {lerobot.__file__}")
+    print(
+        f"lerobot {lerobot.__version__ if hasattr(lerobot, '__version__') else '?'} from {lerobot.__file__}"
+    )
     rows = shard_rows(args.shards)
     ok = True
     with tempfile.TemporaryDirectory() as work:

@@ -41,8 +41,14 @@ class Carry:
         videos: set[str] = set()
         for s in sources:
             ds = LeRobotDataset(Path(s))
-            feats = {k: f for k, f in ds.features.items() if f.get("dtype") != "video"
-                     and k not in F.DEFAULT_KEYS and k not in (F.STATE, F.ACTION) and not F.is_ours(k)}
+            feats = {
+                k: f
+                for k, f in ds.features.items()
+                if f.get("dtype") != "video"
+                and k not in F.DEFAULT_KEYS
+                and k not in (F.STATE, F.ACTION)
+                and not F.is_ours(k)
+            }
             common = feats if common is None else {k: f for k, f in common.items() if feats.get(k) == f}
             for key in (F.STATE, F.ACTION):
                 state_action &= ds.features.get(key, {}).get("names") == joints
@@ -61,15 +67,25 @@ class Carry:
         ds = LeRobotDataset(Path(ep["source_log"]))
         match = [e for e in ds.episodes if e.id == ep.get("episode")]
         if not match:
-            raise ExportError(f"{where}: episode '{ep.get('episode')}' is not in its source {ds.root} any more; "
-                              "re-run the pipeline on the dataset")
+            raise ExportError(
+                f"{where}: episode '{ep.get('episode')}' is not in its source {ds.root} any more; "
+                "re-run the pipeline on the dataset"
+            )
         src = match[0]
         keys = [*self.features, *((F.STATE, F.ACTION) if self.state_action else ())]
         path = ds.root / src.data_file
         own_valid = self.state_action and F.COMMAND_VALID in ds.features  # one of our exports, again
-        cols = [*keys, "timestamp", "episode_index", "frame_index",
-                *([F.STAMP] if F.STAMP in ds.features else []), *([F.COMMAND_VALID] if own_valid else [])]
-        t = pq.read_table(path, columns=cols, filters=[("episode_index", "=", src.index)]).sort_by("frame_index")
+        cols = [
+            *keys,
+            "timestamp",
+            "episode_index",
+            "frame_index",
+            *([F.STAMP] if F.STAMP in ds.features else []),
+            *([F.COMMAND_VALID] if own_valid else []),
+        ]
+        t = pq.read_table(path, columns=cols, filters=[("episode_index", "=", src.index)]).sort_by(
+            "frame_index"
+        )
         if F.STAMP in t.column_names:
             own = t[F.STAMP].to_numpy().astype(np.int64)
         else:
@@ -77,14 +93,19 @@ class Carry:
         pos = {int(s): i for i, s in enumerate(own)}
         missing = [int(s) for s in stamps if int(s) not in pos]
         if missing:
-            raise ExportError(f"{where}: frame stamp {missing[0]} is not a frame of {path} episode {src.index}; "
-                              "the dataset changed since it was annotated - re-run the pipeline")
+            raise ExportError(
+                f"{where}: frame stamp {missing[0]} is not a frame of {path} episode {src.index}; "
+                "the dataset changed since it was annotated - re-run the pipeline"
+            )
         take = t.take([pos[int(s)] for s in stamps])
         out = {k: take[k].combine_chunks() for k in self.features}
         if self.state_action:
             for k in (F.STATE, F.ACTION):
                 arr = np.asarray(take[k].to_pylist(), dtype=np.float32).reshape(len(stamps), -1)
                 out[k] = arr
-            out[F.COMMAND_VALID] = (np.asarray(take[F.COMMAND_VALID].to_pylist(), dtype=bool).reshape(-1) if own_valid
-                                    else np.ones(len(stamps), dtype=bool))
+            out[F.COMMAND_VALID] = (
+                np.asarray(take[F.COMMAND_VALID].to_pylist(), dtype=bool).reshape(-1)
+                if own_valid
+                else np.ones(len(stamps), dtype=bool)
+            )
         return out

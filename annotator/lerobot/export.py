@@ -29,6 +29,15 @@ import numpy as np
 from annotator.errors import ExportError
 from annotator.lerobot import features as F
 from annotator.lerobot.carry import Carry
+from annotator.lerobot.shardio import (
+    ShardFolder,
+    camera_names,
+    depth_image,
+    graph_slots,
+    nested,
+    write_jsonl,
+    write_tasks_parquet,
+)
 from annotator.lerobot.stats import ImageHistogram, flat_columns, vector_stats
 from annotator.lerobot.video import ENCODERS, VideoSpec, VideoWriter, decode_image
 from annotator.workdir import atomic_dir, dumps_json
@@ -58,8 +67,15 @@ class ExportOptions:
     robot_type: str = ""
 
     @staticmethod
-    def parse(shards: Path, out: Path, fmt: str = "lerobot", version: str = "v3.0", codec: str = "av1",
-              rename: str | None = None, depth: bool = False) -> ExportOptions:
+    def parse(
+        shards: Path,
+        out: Path,
+        fmt: str = "lerobot",
+        version: str = "v3.0",
+        codec: str = "av1",
+        rename: str | None = None,
+        depth: bool = False,
+    ) -> ExportOptions:
         if fmt != "lerobot":
             raise ExportError(f"--format {fmt}: unknown export format; the one format is 'lerobot'")
         if version not in VERSIONS:
@@ -74,7 +90,8 @@ class ExportOptions:
             src, dst = src.strip(), dst.strip()
             if not sep or not src or not NAME_RE.match(dst):
                 raise ExportError(
-                    f"--rename {item!r}: expected CAMERA=NEW_NAME (letters, digits, _ . -), e.g. head=cam_high")
+                    f"--rename {item!r}: expected CAMERA=NEW_NAME (letters, digits, _ . -), e.g. head=cam_high"
+                )
             pairs.append((src, dst))
         return ExportOptions(Path(shards), Path(out), version, codec, tuple(pairs), depth)  # type: ignore[arg-type]
 
@@ -102,122 +119,29 @@ class ExportReport:
     def render(self) -> str:
         cams = ", ".join(f"{k}<-{v}" if k != v else k for k, v in self.cameras.items())
         filled = ", ".join(f"{k}={v}" for k, v in self.images_filled.items() if v) or "none"
-        return "\n".join([
-            f"export: LeRobot {self.version} dataset in {self.out} ({self.seconds:.1f} s)",
-            f"  episodes {self.episodes}  frames {self.frames}  fps {self.fps}  cameras {cams} ({self.codec})",
-            f"  gaps closed {self.gaps_closed} ({self.missing_frames} missing frames; timestamp = frame_index/fps, "
-            f"true time in '{F.STAMP}')",
-            f"  images repeated where the shards had none: {filled}",
-            f"  frames whose command is unknown or invalid ('{F.COMMAND_VALID}' false; the state stands in): "
-            f"{self.commands_unknown}",
-            f"  depth (lossless uint16 mm): {', '.join(self.depth) or 'none'}",
-            *([f"  kept from the source LeRobot dataset: {', '.join(self.carried)}"] if self.carried else []),
-            *([f"  source videos left out (not cameras of the pipeline): {', '.join(self.left_out)}"]
-              if self.left_out else []),
-            f"  data {self.data_bytes / 1e6:.2f} MB  video {self.video_bytes / 1e6:.2f} MB",
-        ])
-
-
-# ----------------------------------------------------------------------------- reading the shards
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as err:
-        raise ExportError(f"{path}: missing; pass a shard folder written by 'annotate shard' or 'run'") from err
-    except json.JSONDecodeError as err:
-        raise ExportError(f"{path}: not valid JSON ({err.msg}); rebuild the shards") from err
-
-
-@dataclass(frozen=True)
-class ShardFolder:
-    root: Path
-    info: dict[str, Any]
-    episodes: list[dict[str, Any]]
-
-    @staticmethod
-    def open(root: Path) -> ShardFolder:
-        root = Path(root)
-        if not root.is_dir():
-            raise ExportError(f"{root}: no such shard folder; pass the --out of 'annotate shard' or 'run'")
-        info = _read_json(root / "meta" / "info.json")
-        if not isinstance(info, dict) or info.get("schema", {}).get("name") != "shard":
-            raise ExportError(f"{root}/meta/info.json: not a shard folder's info (schema name is not 'shard')")
-        lines = (root / "meta" / "episodes.jsonl").read_text(encoding="utf-8").splitlines() if (
-            root / "meta" / "episodes.jsonl").is_file() else []
-        episodes = [json.loads(x) for x in lines if x.strip()]
-        if not episodes:
-            raise ExportError(f"{root}/meta/episodes.jsonl: no episodes; nothing to export")
-        return ShardFolder(root, info, episodes)
-
-    def read_episode(self, ep: dict[str, Any], columns: list[str] | None = None) -> Any:
-        import pyarrow.parquet as pq
-
-        path = self.root / ep["shard"]
-        try:
-            t = pq.read_table(path, columns=columns, filters=[(F.S_EPISODE, "=", int(ep["episode_index"]))])
-        except (OSError, ValueError) as err:
-            raise ExportError(f"{path}: unreadable shard file ({err}); rebuild the shards") from err
-        if t.num_rows != int(ep["length"]):
-            raise ExportError(f"{path}: episode {ep['episode_index']} has {t.num_rows} rows, episodes.jsonl says "
-                              f"{ep['length']}; rebuild the shards")
-        return t
-
-
-def _slots(shards: ShardFolder) -> F.GraphSlots:
-    def frames() -> Any:
-        for ep in shards.episodes:
-            t = shards.read_episode(ep, [F.S_NODE_TYPES, F.S_NODE_LABELS, F.S_EDGES])
-            for types, labels, edges in zip(t[F.S_NODE_TYPES].to_pylist(), t[F.S_NODE_LABELS].to_pylist(),
-                                            t[F.S_EDGES].to_pylist(), strict=True):
-                yield types, labels, len(edges)
-
-    return F.GraphSlots.build(frames())
-
-
-def _camera_names(shards: ShardFolder, opts: ExportOptions) -> dict[str, str]:
-    """exported name -> shard camera, in the shards' camera order."""
-    cams = list(shards.info.get("cameras", {}))
-    rename = dict(opts.rename)
-    unknown = sorted(set(rename) - set(cams))
-    if unknown:
-        raise ExportError(f"--rename {unknown[0]}=...: no camera '{unknown[0]}' in {shards.root} "
-                          f"(cameras: {', '.join(cams)})")
-    out = {rename.get(c, c): c for c in cams}
-    if len(out) != len(cams):
-        raise ExportError(f"--rename: two cameras get one name ({', '.join(rename.values())})")
-    return out
-
-
-# ----------------------------------------------------------------------------- arrow columns
-
-
-def _nested(arr: np.ndarray) -> Any:
-    """(n, d1[, d2]) numpy -> fixed_size_list columns (what LeRobot's Sequence / Array2D read)."""
-    import pyarrow as pa
-
-    flat: Any = pa.array(np.ascontiguousarray(arr).reshape(-1))
-    for size in reversed(arr.shape[1:]):
-        flat = pa.FixedSizeListArray.from_arrays(flat, int(size))
-    return flat
-
-
-def _depth(data: bytes | None, spec: dict[str, Any], where: str) -> np.ndarray:
-    h, w = (int(v) for v in spec["shape"])
-    if data is None:
-        return np.zeros((h, w), dtype=np.uint16)
-    if spec.get("encoding") == F.S_DEPTH_RAW:
-        a = np.frombuffer(data, dtype="<u2")
-        if a.size != h * w:
-            raise ExportError(f"{where}: a depth image of {a.size} pixels, expected {h}x{w}; rebuild the shards")
-        return a.reshape(h, w).astype(np.uint16)
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None or img.dtype != np.uint16 or img.shape[:2] != (h, w):
-        raise ExportError(f"{where}: a depth PNG that is not {h}x{w} uint16; rebuild the shards")
-    return img
+        return "\n".join(
+            [
+                f"export: LeRobot {self.version} dataset in {self.out} ({self.seconds:.1f} s)",
+                f"  episodes {self.episodes}  frames {self.frames}  fps {self.fps}  cameras {cams} ({self.codec})",
+                f"  gaps closed {self.gaps_closed} ({self.missing_frames} missing frames; timestamp = frame_index/fps, "
+                f"true time in '{F.STAMP}')",
+                f"  images repeated where the shards had none: {filled}",
+                f"  frames whose command is unknown or invalid ('{F.COMMAND_VALID}' false; the state stands in): "
+                f"{self.commands_unknown}",
+                f"  depth (lossless uint16 mm): {', '.join(self.depth) or 'none'}",
+                *(
+                    [f"  kept from the source LeRobot dataset: {', '.join(self.carried)}"]
+                    if self.carried
+                    else []
+                ),
+                *(
+                    [f"  source videos left out (not cameras of the pipeline): {', '.join(self.left_out)}"]
+                    if self.left_out
+                    else []
+                ),
+                f"  data {self.data_bytes / 1e6:.2f} MB  video {self.video_bytes / 1e6:.2f} MB",
+            ]
+        )
 
 
 @dataclass
@@ -243,24 +167,33 @@ class _Exporter:
         if self.fps <= 0:
             raise ExportError(f"{shards.root}/meta/info.json: fps {info['fps']} is not positive")
         self.joints = list(info["robot"]["joints"])
-        self.cams = _camera_names(shards, opts)
+        self.cams = camera_names(shards, opts.rename)
         self.cam_info = {name: info["cameras"][src] for name, src in self.cams.items()}
         for name, src in self.cams.items():
             if self.cam_info[name].get("rgb_encoding") not in ("jpeg", "png"):
                 raise ExportError(f"{shards.root}: camera '{src}' has no JPEG/PNG images to encode as video")
         self.depth_cams = [n for n, c in self.cam_info.items() if opts.depth and c.get("depth")]
-        self.slots = _slots(shards)
+        self.slots = graph_slots(shards)
         self.unknown = 0
         self.carry = Carry.plan(shards.episodes, self.joints, list(self.cams))
-        self.specs = {n: VideoSpec(opts.codec, self.fps, int(c["width"]), int(c["height"]))  # type: ignore[arg-type]
-                      for n, c in self.cam_info.items()}
-        self.features = F.features(self.joints, self.cam_info, self.slots,
-                                   {n: s.info() for n, s in self.specs.items()}, opts.depth,
-                                   self.carry.features)
+        self.specs = {
+            n: VideoSpec(opts.codec, self.fps, int(c["width"]), int(c["height"]))  # type: ignore[arg-type]
+            for n, c in self.cam_info.items()
+        }
+        self.features = F.features(
+            self.joints,
+            self.cam_info,
+            self.slots,
+            {n: s.info() for n, s in self.specs.items()},
+            opts.depth,
+            self.carry.features,
+        )
         self.tasks: list[str] = [str(t) for t in info.get("tasks", [])]
 
     # -- one episode -------------------------------------------------------------------------
-    def episode(self, ep: dict[str, Any], new_index: int, row0: int, writers: dict[str, VideoWriter]) -> _Episode:
+    def episode(
+        self, ep: dict[str, Any], new_index: int, row0: int, writers: dict[str, VideoWriter]
+    ) -> _Episode:
         import pyarrow as pa
 
         t = self.shards.read_episode(ep)
@@ -276,19 +209,33 @@ class _Exporter:
         if self.carry.state_action:  # the source dataset's own values (the first frame's action included)
             state, action, valid = carried.pop(F.STATE), carried.pop(F.ACTION), carried.pop(F.COMMAND_VALID)
         pos, mask, nval, edges, emask, maps = F.graph_columns(
-            t[F.S_NODE_TYPES].to_pylist(), t[F.S_NODE_LABELS].to_pylist(), t[F.S_NODE_POS].to_pylist(),
-            t[F.S_NODE_VALID].to_pylist(), t[F.S_EDGES].to_pylist(), self.slots)
-        dets = [F.remap_detections(d or [], m) for d, m in zip(t[F.S_DETECTIONS].to_pylist(), maps, strict=True)]
+            t[F.S_NODE_TYPES].to_pylist(),
+            t[F.S_NODE_LABELS].to_pylist(),
+            t[F.S_NODE_POS].to_pylist(),
+            t[F.S_NODE_VALID].to_pylist(),
+            t[F.S_EDGES].to_pylist(),
+            self.slots,
+        )
+        dets = [
+            F.remap_detections(d or [], m) for d, m in zip(t[F.S_DETECTIONS].to_pylist(), maps, strict=True)
+        ]
         cot_json = [str(x) for x in t[F.S_COT_JSON].to_pylist()]
         gaps, missing = F.count_gaps(stamps, frames, self.fps)
         task_index = t[F.S_TASK_INDEX].to_numpy().astype(np.int64)
 
         cols: dict[str, Any] = {
-            F.STATE: _nested(state), F.ACTION: _nested(action),
-            F.STAMP: pa.array(stamps.astype(np.int64)), F.SOURCE_FRAME: pa.array(frames.astype(np.int64)),
-            F.COMMAND_VALID: pa.array(valid), F.NODE_POS: _nested(pos), F.NODE_MASK: _nested(mask),
-            F.NODE_VALID: _nested(nval), F.EDGES: _nested(edges), F.EDGE_MASK: _nested(emask),
-            F.DETECTIONS: pa.array(dets, pa.string()), F.COT_TEXT: pa.array(t[F.S_COT_TEXT].to_pylist(), pa.string()),
+            F.STATE: nested(state),
+            F.ACTION: nested(action),
+            F.STAMP: pa.array(stamps.astype(np.int64)),
+            F.SOURCE_FRAME: pa.array(frames.astype(np.int64)),
+            F.COMMAND_VALID: pa.array(valid),
+            F.NODE_POS: nested(pos),
+            F.NODE_MASK: nested(mask),
+            F.NODE_VALID: nested(nval),
+            F.EDGES: nested(edges),
+            F.EDGE_MASK: nested(emask),
+            F.DETECTIONS: pa.array(dets, pa.string()),
+            F.COT_TEXT: pa.array(t[F.S_COT_TEXT].to_pylist(), pa.string()),
             F.COT_JSON: pa.array(cot_json, pa.string()),
             F.FEASIBILITY: pa.array([F.feasibility_of(x) for x in cot_json], pa.string()),
         }
@@ -300,8 +247,10 @@ class _Exporter:
             images = t[F.S_IMAGE + src].to_pylist()
             present = [b is not None for b in images]
             if not any(present):
-                raise ExportError(f"{where}: camera '{src}' has no image at all; leave the camera out of the "
-                                  "pipeline or re-record")
+                raise ExportError(
+                    f"{where}: camera '{src}' has no image at all; leave the camera out of the "
+                    "pipeline or re-record"
+                )
             first = present.index(True)
             hist = ImageHistogram()
             last: np.ndarray | None = None
@@ -317,11 +266,17 @@ class _Exporter:
             if name in self.depth_cams:
                 spec = self.cam_info[name]["depth"]
                 depth = t[F.S_DEPTH + src].to_pylist()
-                cols[F.DEPTH + name] = _nested(np.stack(
-                    [_depth(d, spec, f"{where} row {r} depth {src}") for r, d in enumerate(depth)]))
+                cols[F.DEPTH + name] = nested(
+                    np.stack(
+                        [depth_image(d, spec, f"{where} row {r} depth {src}") for r, d in enumerate(depth)]
+                    )
+                )
             ex = t[F.S_EXTRINSICS + src].to_pylist() if F.S_EXTRINSICS + src in t.column_names else [None] * n
-            cols[F.EXTRINSICS + name] = _nested(np.array(
-                [np.full(16, np.nan) if e is None else e for e in ex], dtype=np.float64).reshape(n, 4, 4))
+            cols[F.EXTRINSICS + name] = nested(
+                np.array([np.full(16, np.nan) if e is None else e for e in ex], dtype=np.float64).reshape(
+                    n, 4, 4
+                )
+            )
             cols[F.IMAGE_MISSING + name] = pa.array([not p for p in present])
         k = np.arange(n, dtype=np.int64)
         cols[F.TIMESTAMP] = pa.array((k / self.fps).astype(np.float32))
@@ -361,49 +316,39 @@ class _Exporter:
             out["total_videos"] = videos
         out["graphcot"] = {
             "annotator_version": info.get("annotator_version"),
-            "source": {"shards": str(self.shards.root.resolve()), "fps": info.get("fps"),
-                       "pipeline": info.get("pipeline", {}).get("name"),
-                       "pipeline_hash": info.get("pipeline", {}).get("hash")},
-            "clock": {"timestamp": "frame_index / fps on contiguous frames", "true_time": F.STAMP,
-                      "gaps_closed": gaps, "missing_frames": missing},
-            "action": {"definition": "the command at this frame; action[t+1 .. t+H] is the shards' action "
-                       "chunk of frame t (delta_timestamps {'action': [k / fps for k in 1..H]})",
-                       "horizon": info.get("action_horizon"), "first_frame": f"{F.COMMAND_VALID} false"},
+            "source": {
+                "shards": str(self.shards.root.resolve()),
+                "fps": info.get("fps"),
+                "pipeline": info.get("pipeline", {}).get("name"),
+                "pipeline_hash": info.get("pipeline", {}).get("hash"),
+            },
+            "clock": {
+                "timestamp": "frame_index / fps on contiguous frames",
+                "true_time": F.STAMP,
+                "gaps_closed": gaps,
+                "missing_frames": missing,
+            },
+            "action": {
+                "definition": "the command at this frame; action[t+1 .. t+H] is the shards' action "
+                "chunk of frame t (delta_timestamps {'action': [k / fps for k in 1..H]})",
+                "horizon": info.get("action_horizon"),
+                "first_frame": f"{F.COMMAND_VALID} false",
+            },
             "graph": self.slots.info(),
-            "cameras": {n: {**{k: v for k, v in self.cam_info[n].items() if k != "columns"}, "source_camera": s,
-                            "video": F.IMAGE + n, "depth": F.DEPTH + n if n in self.depth_cams else None,
-                            "extrinsics": F.EXTRINSICS + n} for n, s in self.cams.items()},
+            "cameras": {
+                n: {
+                    **{k: v for k, v in self.cam_info[n].items() if k != "columns"},
+                    "source_camera": s,
+                    "video": F.IMAGE + n,
+                    "depth": F.DEPTH + n if n in self.depth_cams else None,
+                    "extrinsics": F.EXTRINSICS + n,
+                }
+                for n, s in self.cams.items()
+            },
             "robot": info.get("robot"),
             "tasks": self.tasks,
         }
         return out
-
-
-def _tasks_parquet(path: Path, tasks: list[str]) -> None:
-    """meta/tasks.parquet: LeRobot reads it with pandas, the task string as the index."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-                            "metadata": {"encoding": "UTF-8"}}],
-        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                     "numpy_type": "int64", "metadata": None},
-                    {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
-                     "metadata": None}],
-        "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.3.3",
-    }
-    schema = pa.schema([("task_index", pa.int64()), ("task", pa.string())],
-                       metadata={"pandas": json.dumps(pandas_meta)})
-    table = pa.Table.from_arrays([pa.array(range(len(tasks)), pa.int64()), pa.array(tasks, pa.string())],
-                                 schema=schema)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, path)
-
-
-def _jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
-    path.write_text("".join(json.dumps(r, sort_keys=True, allow_nan=False) + "\n" for r in rows), encoding="utf-8")
 
 
 def _merge_hists(eps: list[_Episode]) -> dict[str, ImageHistogram]:
@@ -418,14 +363,18 @@ def _prepare_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ExportError(f"{out}: exists and is a file; choose another --out")
     if out.is_dir() and any(out.iterdir()) and not (out / "meta" / "info.json").is_file():
-        raise ExportError(f"{out}: exists, is not empty and is not a LeRobot dataset; choose another --out or remove it")
+        raise ExportError(
+            f"{out}: exists, is not empty and is not a LeRobot dataset; choose another --out or remove it"
+        )
     if (out / "meta" / "info.json").is_file():
         try:
             ok = "codebase_version" in json.loads((out / "meta" / "info.json").read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError):
             ok = False
         if not ok:
-            raise ExportError(f"{out}: holds a meta/info.json that is not a LeRobot dataset's; choose another --out")
+            raise ExportError(
+                f"{out}: holds a meta/info.json that is not a LeRobot dataset's; choose another --out"
+            )
 
 
 def export_lerobot(opts: ExportOptions) -> ExportReport:
@@ -446,16 +395,25 @@ def export_lerobot(opts: ExportOptions) -> ExportReport:
         writers: dict[str, VideoWriter] = {}
         data_writer: Any = None
         if v3:
-            writers = {n: VideoWriter(tmp / V3_VIDEO.format(video_key=F.IMAGE + n, chunk_index=0, file_index=0), s)
-                       for n, s in ex.specs.items()}
+            writers = {
+                n: VideoWriter(tmp / V3_VIDEO.format(video_key=F.IMAGE + n, chunk_index=0, file_index=0), s)
+                for n, s in ex.specs.items()
+            }
         row0 = 0
         try:
             for new_index, ep in enumerate(shards.episodes):
                 chunk = new_index // CHUNKS_SIZE
                 if not v3:
-                    writers = {n: VideoWriter(tmp / V21_VIDEO.format(episode_chunk=chunk, video_key=F.IMAGE + n,
-                                                                   episode_index=new_index), s)
-                               for n, s in ex.specs.items()}
+                    writers = {
+                        n: VideoWriter(
+                            tmp
+                            / V21_VIDEO.format(
+                                episode_chunk=chunk, video_key=F.IMAGE + n, episode_index=new_index
+                            ),
+                            s,
+                        )
+                        for n, s in ex.specs.items()
+                    }
                 start_frames = {n: w.frames for n, w in writers.items()}
                 e = ex.episode(ep, new_index, row0, writers)
                 if v3:
@@ -473,18 +431,35 @@ def export_lerobot(opts: ExportOptions) -> ExportReport:
                 task = ex.tasks[int(ep.get("task_index", 0))] if ex.tasks else str(ep.get("task", ""))
                 row: dict[str, Any] = {"episode_index": new_index, "tasks": [task], "length": e.length}
                 if v3:
-                    row.update({"data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": row0,
-                                "dataset_to_index": row0 + e.length})
+                    row.update(
+                        {
+                            "data/chunk_index": 0,
+                            "data/file_index": 0,
+                            "dataset_from_index": row0,
+                            "dataset_to_index": row0 + e.length,
+                        }
+                    )
                     for n in writers:
                         key = F.IMAGE + n
-                        row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
-                                    f"videos/{key}/from_timestamp": start_frames[n] / ex.fps,
-                                    f"videos/{key}/to_timestamp": (start_frames[n] + e.length) / ex.fps})
+                        row.update(
+                            {
+                                f"videos/{key}/chunk_index": 0,
+                                f"videos/{key}/file_index": 0,
+                                f"videos/{key}/from_timestamp": start_frames[n] / ex.fps,
+                                f"videos/{key}/to_timestamp": (start_frames[n] + e.length) / ex.fps,
+                            }
+                        )
                     for feat, st in e.stats.items():
                         row.update(flat_columns(feat, st))
                     row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
-                row.update({"graphcot/episode": str(ep.get("episode", "")), "graphcot/split": str(ep.get("split", "")),
-                            "graphcot/gaps_closed": e.gaps, "graphcot/missing_frames": e.missing})
+                row.update(
+                    {
+                        "graphcot/episode": str(ep.get("episode", "")),
+                        "graphcot/split": str(ep.get("split", "")),
+                        "graphcot/gaps_closed": e.gaps,
+                        "graphcot/missing_frames": e.missing,
+                    }
+                )
                 ep_rows.append(row)
                 done.append(e)
                 row0 += e.length
@@ -499,8 +474,10 @@ def export_lerobot(opts: ExportOptions) -> ExportReport:
         missing = sum(e.missing for e in done)
         meta = tmp / "meta"
         meta.mkdir(exist_ok=True)
-        all_stats: dict[str, Any] = {F.STATE: vector_stats(np.concatenate([e.state for e in done])),
-                                     F.ACTION: vector_stats(np.concatenate([e.action for e in done]))}
+        all_stats: dict[str, Any] = {
+            F.STATE: vector_stats(np.concatenate([e.state for e in done])),
+            F.ACTION: vector_stats(np.concatenate([e.action for e in done])),
+        }
         for n, h in _merge_hists(done).items():
             all_stats[F.IMAGE + n] = h.stats()
         (meta / "stats.json").write_bytes(dumps_json(all_stats))
@@ -510,19 +487,36 @@ def export_lerobot(opts: ExportOptions) -> ExportReport:
             path = meta / "episodes" / "chunk-000" / "file-000.parquet"
             path.parent.mkdir(parents=True)
             pq.write_table(pa.Table.from_pylist(ep_rows), path)
-            _tasks_parquet(meta / "tasks.parquet", ex.tasks)
+            write_tasks_parquet(meta / "tasks.parquet", ex.tasks)
         else:
-            _jsonl(meta / "episodes.jsonl", ep_rows)
-            _jsonl(meta / "tasks.jsonl", [{"task_index": i, "task": t} for i, t in enumerate(ex.tasks)])
-            _jsonl(meta / "episodes_stats.jsonl",
-                   [{"episode_index": i, "stats": e.stats} for i, e in enumerate(done)])
-        (meta / "info.json").write_bytes(dumps_json(ex.info_json(len(done), frames, gaps, missing,
-                                                                  len(done) * len(ex.cams))))
+            write_jsonl(meta / "episodes.jsonl", ep_rows)
+            write_jsonl(meta / "tasks.jsonl", [{"task_index": i, "task": t} for i, t in enumerate(ex.tasks)])
+            write_jsonl(
+                meta / "episodes_stats.jsonl",
+                [{"episode_index": i, "stats": e.stats} for i, e in enumerate(done)],
+            )
+        (meta / "info.json").write_bytes(
+            dumps_json(ex.info_json(len(done), frames, gaps, missing, len(done) * len(ex.cams)))
+        )
         data_bytes = sum(p.stat().st_size for p in (tmp / "data").rglob("*.parquet"))
         video_bytes = sum(p.stat().st_size for p in (tmp / "videos").rglob("*.mp4"))
     filled = {n: sum(e.filled[n] for e in done) for n in ex.cams}
-    return ExportReport(out, opts.version, opts.codec, ex.fps, len(done), frames, dict(ex.cams), gaps, missing, filled,
-                        ex.unknown, data_bytes, video_bytes,
-                        time.monotonic() - t0, list(ex.depth_cams),
-                        [*ex.carry.features, *((F.STATE, F.ACTION) if ex.carry.state_action else ())],
-                        list(ex.carry.left_out))
+    return ExportReport(
+        out,
+        opts.version,
+        opts.codec,
+        ex.fps,
+        len(done),
+        frames,
+        dict(ex.cams),
+        gaps,
+        missing,
+        filled,
+        ex.unknown,
+        data_bytes,
+        video_bytes,
+        time.monotonic() - t0,
+        list(ex.depth_cams),
+        [*ex.carry.features, *((F.STATE, F.ACTION) if ex.carry.state_action else ())],
+        list(ex.carry.left_out),
+    )

@@ -54,7 +54,12 @@ STATE = "observation.state"
 ACTION = "action"
 IMAGE = "observation.images."
 TIMESTAMP, FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX = (
-    "timestamp", "frame_index", "episode_index", "index", "task_index")
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+)
 # Ours.
 STAMP = "stamp_ns"
 SOURCE_FRAME = "source_frame_index"
@@ -73,8 +78,20 @@ EXTRINSICS = "extrinsics."
 IMAGE_MISSING = "image_missing."
 
 # Every key of ours (a re-import of our own export replaces these and keeps all others).
-OUR_FIXED = (STAMP, SOURCE_FRAME, COMMAND_VALID, NODE_POS, NODE_MASK, NODE_VALID, EDGES, EDGE_MASK,
-             DETECTIONS, COT_TEXT, COT_JSON, FEASIBILITY)
+OUR_FIXED = (
+    STAMP,
+    SOURCE_FRAME,
+    COMMAND_VALID,
+    NODE_POS,
+    NODE_MASK,
+    NODE_VALID,
+    EDGES,
+    EDGE_MASK,
+    DETECTIONS,
+    COT_TEXT,
+    COT_JSON,
+    FEASIBILITY,
+)
 OUR_PREFIXES = (DEPTH, EXTRINSICS, IMAGE_MISSING)
 DEFAULT_KEYS = (TIMESTAMP, FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX)
 
@@ -177,8 +194,9 @@ def features(
 # ----------------------------------------------------------------------------- per-episode columns
 
 
-def per_frame_action(state: np.ndarray, chunks: np.ndarray, pads: np.ndarray,
-                     frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def per_frame_action(
+    state: np.ndarray, chunks: np.ndarray, pads: np.ndarray, frames: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The command at each row from the rows' chunks: row r's command is entry ``f_r - f_{r-1} - 1`` of
     row r-1's chunk (the chunk holds the commands at the next H align frames). The first row's command
     is not in the shards: its state stands in, with ``command_valid`` false."""
@@ -197,8 +215,14 @@ def per_frame_action(state: np.ndarray, chunks: np.ndarray, pads: np.ndarray,
     return action, valid
 
 
-def graph_columns(types: list[list[str]], labels: list[list[str]], positions: list[Any], valid: list[list[bool]],
-                  edges: list[Any], slots: GraphSlots) -> tuple[Any, ...]:
+def graph_columns(
+    types: list[list[str]],
+    labels: list[list[str]],
+    positions: list[Any],
+    valid: list[list[bool]],
+    edges: list[Any],
+    slots: GraphSlots,
+) -> tuple[Any, ...]:
     """(positions [n,S,3], node mask [n,S], node valid [n,S], edges [n,E,2], edge mask [n,E], per-row
     node -> slot maps) of one episode's graph columns."""
     index = {key: i for i, key in enumerate(slots.slots)}

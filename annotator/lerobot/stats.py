@@ -59,12 +59,19 @@ class ImageHistogram:
         def col(a: np.ndarray) -> list[list[list[float]]]:
             return [[[float(x)]] for x in a]
 
-        out: dict[str, Any] = {"min": col(lo), "max": col(hi), "mean": col(mean), "std": col(np.sqrt(var)),
-                               "count": [int(self.frames)]}
+        out: dict[str, Any] = {
+            "min": col(lo),
+            "max": col(hi),
+            "mean": col(mean),
+            "std": col(np.sqrt(var)),
+            "count": [int(self.frames)],
+        }
         cdf = np.cumsum(self.hist, axis=1)
         for name, q in QUANTILES.items():
-            idx = [int(np.searchsorted(cdf[c], q * cdf[c, -1], side="left")) if cdf[c, -1] else 0
-                   for c in range(3)]
+            idx = [
+                int(np.searchsorted(cdf[c], q * cdf[c, -1], side="left")) if cdf[c, -1] else 0
+                for c in range(3)
+            ]
             out[name] = col(np.array([v[min(i, 255)] for i in idx]))
         return out
 

@@ -79,12 +79,16 @@ class LeRobotDataset:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         try:
-            self.info: dict[str, Any] = json.loads((self.root / "meta" / "info.json").read_text(encoding="utf-8"))
+            self.info: dict[str, Any] = json.loads(
+                (self.root / "meta" / "info.json").read_text(encoding="utf-8")
+            )
         except (OSError, json.JSONDecodeError) as err:
             raise LogError(f"{self.root}/meta/info.json: unreadable ({err}); not a LeRobot dataset") from err
         self.version = str(self.info.get("codebase_version", ""))
         if not (self.version.startswith("v3.") or self.version in ("v2.0", "v2.1")):
-            raise LogError(f"{self.root}: LeRobot dataset version {self.version!r}; only v2.0, v2.1 and v3.0 are read")
+            raise LogError(
+                f"{self.root}: LeRobot dataset version {self.version!r}; only v2.0, v2.1 and v3.0 are read"
+            )
         try:
             self.fps = int(self.info["fps"])
             self.features: dict[str, dict[str, Any]] = dict(self.info["features"])
@@ -99,20 +103,42 @@ class LeRobotDataset:
         if self.version.startswith("v3."):
             files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
             if not files:
-                raise LogError(f"{self.root}: no meta/episodes/chunk-*/file-*.parquet; the dataset is incomplete")
+                raise LogError(
+                    f"{self.root}: no meta/episodes/chunk-*/file-*.parquet; the dataset is incomplete"
+                )
             rows = [r for f in files for r in _table(f).to_pylist()]
             rows.sort(key=lambda r: int(r["episode_index"]))
             vkeys = self.video_keys
             for r in rows:
                 e = int(r["episode_index"])
-                data = self.info["data_path"].format(chunk_index=r["data/chunk_index"], file_index=r["data/file_index"])
+                data = self.info["data_path"].format(
+                    chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
+                )
                 vids = tuple(
-                    (k, self.info["video_path"].format(video_key=k, chunk_index=r[f"videos/{k}/chunk_index"],
-                                                        file_index=r[f"videos/{k}/file_index"]),
-                     float(r[f"videos/{k}/from_timestamp"]), float(r[f"videos/{k}/to_timestamp"])) for k in vkeys)
-                out.append(LeRobotEpisode(e, str(r.get("graphcot/episode") or f"{stem}_ep{e:06d}"), int(r["length"]),
-                                          tuple(r.get("tasks") or ()), int(r["dataset_from_index"]),
-                                          int(r["dataset_to_index"]), data, vids))
+                    (
+                        k,
+                        self.info["video_path"].format(
+                            video_key=k,
+                            chunk_index=r[f"videos/{k}/chunk_index"],
+                            file_index=r[f"videos/{k}/file_index"],
+                        ),
+                        float(r[f"videos/{k}/from_timestamp"]),
+                        float(r[f"videos/{k}/to_timestamp"]),
+                    )
+                    for k in vkeys
+                )
+                out.append(
+                    LeRobotEpisode(
+                        e,
+                        str(r.get("graphcot/episode") or f"{stem}_ep{e:06d}"),
+                        int(r["length"]),
+                        tuple(r.get("tasks") or ()),
+                        int(r["dataset_from_index"]),
+                        int(r["dataset_to_index"]),
+                        data,
+                        vids,
+                    )
+                )
             return out
         path = self.root / "meta" / "episodes.jsonl"
         if not path.is_file():
@@ -122,10 +148,27 @@ class LeRobotDataset:
         for r in sorted(rows, key=lambda r: int(r["episode_index"])):
             e = int(r["episode_index"])
             data = self.info["data_path"].format(episode_chunk=e // chunks, episode_index=e)
-            vids = tuple((k, self.info["video_path"].format(episode_chunk=e // chunks, video_key=k, episode_index=e),
-                          0.0, int(r["length"]) / self.fps) for k in self.video_keys)
-            out.append(LeRobotEpisode(e, str(r.get("graphcot/episode") or f"{stem}_ep{e:06d}"), int(r["length"]),
-                                      tuple(r.get("tasks") or ()), -1, -1, data, vids))
+            vids = tuple(
+                (
+                    k,
+                    self.info["video_path"].format(episode_chunk=e // chunks, video_key=k, episode_index=e),
+                    0.0,
+                    int(r["length"]) / self.fps,
+                )
+                for k in self.video_keys
+            )
+            out.append(
+                LeRobotEpisode(
+                    e,
+                    str(r.get("graphcot/episode") or f"{stem}_ep{e:06d}"),
+                    int(r["length"]),
+                    tuple(r.get("tasks") or ()),
+                    -1,
+                    -1,
+                    data,
+                    vids,
+                )
+            )
         return out
 
     @property
@@ -157,7 +200,11 @@ def _ros(msgtype: str, /, **kw: Any) -> Any:
 
 
 def _header(stamp_ns: int, frame_id: str) -> Any:
-    t = _ros("builtin_interfaces/msg/Time", sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+    t = _ros(
+        "builtin_interfaces/msg/Time",
+        sec=int(stamp_ns // 1_000_000_000),
+        nanosec=int(stamp_ns % 1_000_000_000),
+    )
     return _ros("std_msgs/msg/Header", stamp=t, frame_id=frame_id)
 
 
@@ -181,9 +228,12 @@ class LeRobotSource(LogSource):
                 out["/" + key] = ("image", key)
             elif dtype == "uint16" and len(shape) == 2:
                 out["/" + key] = ("depth", key)
-            elif dtype in VECTOR_DTYPES and len(shape) == 1 and key not in (
-                    "timestamp", "frame_index", "episode_index", "index", "task_index") and (
-                    key in ("observation.state", "action") or (dtype.startswith("float") and shape[0] > 1)):
+            elif (
+                dtype in VECTOR_DTYPES
+                and len(shape) == 1
+                and key not in ("timestamp", "frame_index", "episode_index", "index", "task_index")
+                and (key in ("observation.state", "action") or (dtype.startswith("float") and shape[0] > 1))
+            ):
                 out["/" + key] = ("joints", key)
         for name, cam in (self.ds.ours.get("cameras") or {}).items():
             key = cam.get("video") or f"observation.images.{name}"
@@ -193,9 +243,13 @@ class LeRobotSource(LogSource):
 
     def topics(self) -> dict[str, TopicInfo]:
         total = sum(e.length for e in self.ds.episodes)
-        types = {"video": "sensor_msgs/msg/Image", "image": "sensor_msgs/msg/CompressedImage",
-                 "depth": "sensor_msgs/msg/Image", "joints": "sensor_msgs/msg/JointState",
-                 "info": "sensor_msgs/msg/CameraInfo"}
+        types = {
+            "video": "sensor_msgs/msg/Image",
+            "image": "sensor_msgs/msg/CompressedImage",
+            "depth": "sensor_msgs/msg/Image",
+            "joints": "sensor_msgs/msg/JointState",
+            "info": "sensor_msgs/msg/CameraInfo",
+        }
         return {t: TopicInfo(types[k], total, (types[k],)) for t, (k, _) in sorted(self._topics.items())}
 
     def end_time_ns(self) -> int | None:
@@ -205,15 +259,24 @@ class LeRobotSource(LogSource):
         ep = self._last
         if ep is None:
             return {}
-        rec = {"instruction": ep.tasks[0] if ep.tasks else "",
-               "lerobot": {"dataset": str(self.ds.root.resolve()), "version": self.ds.version,
-                           "episode_index": ep.index, "tasks": list(ep.tasks), "fps": self.ds.fps}}
+        rec = {
+            "instruction": ep.tasks[0] if ep.tasks else "",
+            "lerobot": {
+                "dataset": str(self.ds.root.resolve()),
+                "version": self.ds.version,
+                "episode_index": ep.index,
+                "tasks": list(ep.tasks),
+                "fps": self.ds.fps,
+            },
+        }
         return {"episode": {"json": json.dumps(rec, sort_keys=True)}}
 
     def messages(
         self, topics: Iterable[str] | None = None, start_ns: int | None = None, end_ns: int | None = None
     ) -> Iterator[Message]:
-        wanted = sorted(self._topics if topics is None else (self._resolve(topics) or set()) & set(self._topics))
+        wanted = sorted(
+            self._topics if topics is None else (self._resolve(topics) or set()) & set(self._topics)
+        )
         if not wanted:
             return
         for ep in self.ds.episodes:
@@ -247,29 +310,56 @@ class LeRobotSource(LogSource):
                 if kind == "video":
                     got = next(videos[topic], None)
                     if got is None or got[0] != r:
-                        raise LogError(f"{self.ds.root}: video {key} of episode {ep.index} lacks frame {r} "
-                                       f"(got {None if got is None else got[0]}); the dataset is damaged")
+                        raise LogError(
+                            f"{self.ds.root}: video {key} of episode {ep.index} lacks frame {r} "
+                            f"(got {None if got is None else got[0]}); the dataset is damaged"
+                        )
                     rgb = got[1]
-                    msg = _ros("sensor_msgs/msg/Image", header=_header(stamp, key), height=rgb.shape[0],
-                               width=rgb.shape[1], encoding="rgb8", is_bigendian=0, step=rgb.shape[1] * 3,
-                               data=rgb.reshape(-1))
+                    msg = _ros(
+                        "sensor_msgs/msg/Image",
+                        header=_header(stamp, key),
+                        height=rgb.shape[0],
+                        width=rgb.shape[1],
+                        encoding="rgb8",
+                        is_bigendian=0,
+                        step=rgb.shape[1] * 3,
+                        data=rgb.reshape(-1),
+                    )
                 elif kind == "image":
                     v = rows[key][r]
                     data = v.get("bytes") if isinstance(v, dict) else v
                     if data is None:
-                        raise LogError(f"{self.ds.root}: image {key} of episode {ep.index} frame {r} has no bytes")
-                    msg = _ros("sensor_msgs/msg/CompressedImage", header=_header(stamp, key), format="png",
-                               data=np.frombuffer(data, dtype=np.uint8))
+                        raise LogError(
+                            f"{self.ds.root}: image {key} of episode {ep.index} frame {r} has no bytes"
+                        )
+                    msg = _ros(
+                        "sensor_msgs/msg/CompressedImage",
+                        header=_header(stamp, key),
+                        format="png",
+                        data=np.frombuffer(data, dtype=np.uint8),
+                    )
                 elif kind == "depth":
                     d = np.asarray(rows[key][r], dtype=np.uint16)
-                    msg = _ros("sensor_msgs/msg/Image", header=_header(stamp, key), height=d.shape[0],
-                               width=d.shape[1], encoding="16UC1", is_bigendian=0, step=d.shape[1] * 2,
-                               data=d.astype("<u2").view(np.uint8).reshape(-1))
+                    msg = _ros(
+                        "sensor_msgs/msg/Image",
+                        header=_header(stamp, key),
+                        height=d.shape[0],
+                        width=d.shape[1],
+                        encoding="16UC1",
+                        is_bigendian=0,
+                        step=d.shape[1] * 2,
+                        data=d.astype("<u2").view(np.uint8).reshape(-1),
+                    )
                 elif kind == "joints":
                     pos = np.asarray(rows[key][r], dtype=np.float64).reshape(-1)
-                    msg = _ros("sensor_msgs/msg/JointState", header=_header(stamp, key),
-                               name=self.joint_names(key, len(pos)), position=pos,
-                               velocity=np.zeros(0), effort=np.zeros(0))
+                    msg = _ros(
+                        "sensor_msgs/msg/JointState",
+                        header=_header(stamp, key),
+                        name=self.joint_names(key, len(pos)),
+                        position=pos,
+                        velocity=np.zeros(0),
+                        effort=np.zeros(0),
+                    )
                 else:  # camera info: once per frame, like a driver
                     msg = infos[topic](stamp)
                 yield Message(topic, msg.__msgtype__, t_log, msg)
@@ -286,12 +376,28 @@ class LeRobotSource(LogSource):
         cam = self.ds.ours["cameras"][name]
 
         def make(stamp: int) -> Any:
-            roi = _ros("sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-            return _ros("sensor_msgs/msg/CameraInfo", header=_header(stamp, str(cam.get("frame", ""))),
-                        height=int(cam["height"]), width=int(cam["width"]),
-                        distortion_model=str(cam.get("distortion_model", "plumb_bob")),
-                        d=np.asarray(cam.get("D", []), dtype=np.float64), k=np.asarray(cam["K"], dtype=np.float64),
-                        r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0, binning_y=0, roi=roi)
+            roi = _ros(
+                "sensor_msgs/msg/RegionOfInterest",
+                x_offset=0,
+                y_offset=0,
+                height=0,
+                width=0,
+                do_rectify=False,
+            )
+            return _ros(
+                "sensor_msgs/msg/CameraInfo",
+                header=_header(stamp, str(cam.get("frame", ""))),
+                height=int(cam["height"]),
+                width=int(cam["width"]),
+                distortion_model=str(cam.get("distortion_model", "plumb_bob")),
+                d=np.asarray(cam.get("D", []), dtype=np.float64),
+                k=np.asarray(cam["K"], dtype=np.float64),
+                r=np.eye(3).reshape(-1),
+                p=np.zeros(12),
+                binning_x=0,
+                binning_y=0,
+                roi=roi,
+            )
 
         return make
 
@@ -316,10 +422,20 @@ def write_detections(path: Path, camera: str, out: Path) -> int:
         rows = ds.rows(ep, ["graph.detections", *(["stamp_ns"] if "stamp_ns" in ds.features else [])])
         base = ep.window[0]
         for r in range(ep.length):
-            stamp = int(rows["stamp_ns"][r]) if "stamp_ns" in rows else base + int(round(float(rows["timestamp"][r]) * 1e9))
-            dets = [{"label": d["label"], "score": d["score"], "bbox": d["bbox"]}
-                    for d in json.loads(rows["graph.detections"][r])]
-            lines.append(json.dumps({"episode": ep.id, "camera": camera, "stamp_ns": stamp, "detections": dets},
-                                    sort_keys=True))
+            stamp = (
+                int(rows["stamp_ns"][r])
+                if "stamp_ns" in rows
+                else base + int(round(float(rows["timestamp"][r]) * 1e9))
+            )
+            dets = [
+                {"label": d["label"], "score": d["score"], "bbox": d["bbox"]}
+                for d in json.loads(rows["graph.detections"][r])
+            ]
+            lines.append(
+                json.dumps(
+                    {"episode": ep.id, "camera": camera, "stamp_ns": stamp, "detections": dets},
+                    sort_keys=True,
+                )
+            )
     atomic_write_bytes(Path(out), "".join(x + "\n" for x in lines).encode())
     return len(lines)
