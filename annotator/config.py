@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import types
 import typing
@@ -22,9 +23,23 @@ from annotator.errors import ConfigError
 ClockName = Literal["header", "log"]
 StateMode = Literal["interpolate", "previous", "nearest"]
 DetectorName = Literal["sim", "yolo-world", "precomputed"]
-DepthMode = Literal["center", "median", "centroid"]
+DepthMode = Literal["center", "median", "centroid", "plane"]
+PlaneShape = Literal["cylinder", "ellipsoid"]
 GeneratorName = Literal["template", "openai"]
 SplitMode = Literal["none", "topic", "gap"]
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    # The gripper's driven joint (one of [robot] joints), e.g. "left_drive_joint".
+    joint: str
+    # Its value when fully open and when fully closed, in the joint's units (either direction: the
+    # xArm gripper's drive_joint is 0 open, 0.85 closed; a Panda finger 0.04 open, 0 closed).
+    open: float
+    closed: float
+    # The two finger (pad) links whose distance is the opening, one per side; () = found from the URDF
+    # (the links that hang from the hand and move with the gripper's joints, when there are two).
+    finger_links: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -41,6 +56,10 @@ class RobotConfig:
     name: str = ""
     # Joints whose chain origins become graph nodes; defaults to every arm joint in `joints`.
     graph_joints: tuple[str, ...] = ()
+    # One gripper per end effector (same order), for grippers the URDF alone does not describe (which
+    # way closes, which links are the fingers); () = inferred (the fingers' joint closes towards its
+    # lower limit, two finger links).
+    grippers: tuple[GripperConfig, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -61,6 +80,11 @@ class CameraConfig:
     segmentation: str = ""
     # Simulator-only: topic with the true capture instant and joint vector of each render.
     truth: str = ""
+    # Topic of the depth stream's own sensor_msgs/CameraInfo, where depth is not registered to colour
+    # (RealSense: depth fx 388 vs colour fx 604); "" = depth shares the colour image's intrinsics and size.
+    depth_info: str = ""
+    # The depth image's optical frame where it differs from `frame` (resolved like `frame`); "" = `frame`.
+    depth_frame: str = ""
 
 
 @dataclass(frozen=True)
@@ -87,8 +111,9 @@ class AlignConfig:
     camera_tolerance_ms: float = 0.0
     # How joint states are sampled at a frame stamp.
     state: StateMode = "interpolate"
-    # The largest gap between the two bracketing joint samples that may be used.
-    state_max_gap_ms: float = 20.0
+    # The largest gap between the two bracketing joint samples that may be used (and the longest a
+    # command stays in effect); 0 means STATE_GAP_PERIODS (3) times the stream's median period.
+    state_max_gap_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -111,8 +136,14 @@ class GraphConfig:
     detector: DetectorName = "sim"
     # Object classes to detect (YOLO-World prompts; labels kept by the other detectors).
     classes: tuple[str, ...] = ()
-    # How a detection's depth becomes a 3D point: "center", "median" or "centroid".
+    # How a detection's depth becomes a 3D point: "center", "median" or "centroid"; "plane" for a camera
+    # without depth: the detection's box on the known support surface `support_z_m`.
     depth: DepthMode = "centroid"
+    # `plane` mode: height (m) of the horizontal surface the objects rest on, in [robot] base_frame.
+    support_z_m: float | None = None
+    # `plane` mode: the shape each object is fitted as to its box: "cylinder" (upright: cups, boxes, plates)
+    # or "ellipsoid" (of revolution: fruit, balls).
+    plane_shape: PlaneShape = "cylinder"
     # Valid depth range in metres; depth outside it is invalid (the node is kept, flagged).
     min_depth_m: float = 0.1
     max_depth_m: float = 5.0
@@ -404,6 +435,8 @@ def _convert(tp: Any, value: Any, source: Path, path: list[str]) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if value != value:  # NaN
+            raise ConfigError(f"{where}: expected a number, got nan")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -453,7 +486,59 @@ def _check(cfg: PipelineConfig, source: Path) -> None:
             raise ConfigError(f"{source}: [cameras.{name}] intrinsics: expected [fx, fy, cx, cy]")
         if cam.depth_scale <= 0:
             raise ConfigError(f"{source}: [cameras.{name}] depth_scale: must be positive")
+    _check_graph_depth(cfg, source)
+    _check_grippers(cfg, source)
+    if cfg.align.state_max_gap_ms < 0:
+        raise ConfigError(f"{source}: [align] state_max_gap_ms: must be >= 0 (0 = from the joint stream's rate)")
     if cfg.graph.detector == "precomputed" and not cfg.graph.detections_file:
         raise ConfigError(f"{source}: [graph] detections_file: required when detector = 'precomputed'")
     if not cfg.robot.urdf.is_file():
         raise ConfigError(f"{source}: [robot] urdf: file not found: {cfg.robot.urdf}")
+
+
+def _check_graph_depth(cfg: PipelineConfig, source: Path) -> None:
+    """A depth mode needs the [graph] camera's depth; ``plane`` needs the support surface."""
+    g = cfg.graph
+    cam = cfg.cameras[g.camera]
+    for name, c in cfg.cameras.items():
+        for key in ("depth_info", "depth_frame"):
+            if getattr(c, key) and not c.depth:
+                raise ConfigError(f"{source}: [cameras.{name}] {key}: the camera has no depth topic (depth is empty)")
+    if g.depth == "plane":
+        if g.support_z_m is None:
+            raise ConfigError(
+                f'{source}: [graph] support_z_m: depth = "plane" needs the height (m) of the surface the objects '
+                f"rest on, in [robot] base_frame ({cfg.robot.base_frame}), e.g. the table top"
+            )
+        if not math.isfinite(g.support_z_m):
+            raise ConfigError(f"{source}: [graph] support_z_m: must be a finite height in metres")
+    elif not cam.depth:
+        raise ConfigError(
+            f"{source}: [graph] depth: mode '{g.depth}' needs a depth image but camera '{g.camera}' has none "
+            f'([cameras.{g.camera}] depth is empty); for an RGB-only camera set [graph] depth = "plane" and '
+            f"support_z_m, or configure [cameras.{g.camera}] depth"
+        )
+
+
+def _check_grippers(cfg: PipelineConfig, source: Path) -> None:
+    grippers = cfg.robot.grippers
+    if not grippers:
+        return
+    ees = cfg.robot.end_effectors
+    if len(grippers) != len(ees):
+        raise ConfigError(
+            f"{source}: [robot] grippers: need one per [robot] end_effectors entry ({', '.join(ees)}), "
+            f"got {len(grippers)}"
+        )
+    for i, gr in enumerate(grippers):
+        where = f"{source}: [robot] grippers[{i}]"
+        if gr.joint not in cfg.robot.joints:
+            raise ConfigError(f"{where} joint: '{gr.joint}' is not in [robot] joints")
+        if not (math.isfinite(gr.open) and math.isfinite(gr.closed)) or gr.open == gr.closed:
+            raise ConfigError(f"{where} open/closed: need two different finite joint values, got "
+                              f"{gr.open} and {gr.closed}")
+        if gr.finger_links and (len(gr.finger_links) != 2 or gr.finger_links[0] == gr.finger_links[1]):
+            raise ConfigError(f"{where} finger_links: need two links (one finger pad per side), got "
+                              f"{list(gr.finger_links)}")
+    if cfg.cot.gripper_joints and tuple(cfg.cot.gripper_joints) != tuple(g.joint for g in grippers):
+        raise ConfigError(f"{source}: [cot] gripper_joints: disagrees with [robot] grippers' joints; keep one of them")

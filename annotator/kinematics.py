@@ -59,6 +59,15 @@ class Gripper:
     joints: tuple[str, ...]
     limits: tuple[tuple[float, float], ...]  # (lower, upper); upper = open for prismatic fingers
     finger_links: tuple[str, ...]
+    # The driven joint's value fully open and fully closed ([robot] grippers, else the URDF limits:
+    # upper = open, lower = closed); NaN without a driven joint.
+    open: float = float("nan")
+    closed: float = float("nan")
+
+    def closure(self, q: np.ndarray) -> np.ndarray:
+        """How far the gripper has closed, 0 = open .. 1 = closed, from its joint's values (NaN unknown)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return (np.asarray(q, dtype=np.float64) - self.open) / (self.closed - self.open)
 
 
 class RobotModel:
@@ -71,6 +80,7 @@ class RobotModel:
         joints: Sequence[str],
         end_effectors: Sequence[str] = (),
         graph_joints: Sequence[str] = (),
+        grippers: Sequence[Any] = (),
     ) -> None:
         import torch
 
@@ -116,11 +126,16 @@ class RobotModel:
         self._off = np.array(off, dtype=np.float64)
         self._torch = torch
         self._graph_joints = tuple(graph_joints)
+        # [robot] grippers (config.GripperConfig), one per end effector, or () to infer them.
+        self._grippers = dict(zip(self.end_effectors, grippers, strict=False)) if grippers else {}
+        for g in self._grippers.values():
+            self.require_links(g.finger_links, "[robot] grippers finger_links")
 
     @classmethod
     def from_config(cls, robot: Any) -> RobotModel:
         """From a ``RobotConfig`` (``[robot]``)."""
-        return cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints)
+        return cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints,
+                   getattr(robot, "grippers", ()))
 
     # ----------------------------------------------------------------------------- structure
     def _resolve(self, param: str, col: dict[str, int], depth: int) -> tuple[int, float, float]:
@@ -214,7 +229,15 @@ class RobotModel:
             lo = float(lim.lower) if lim is not None and lim.lower is not None else 0.0
             hi = float(lim.upper) if lim is not None and lim.upper is not None else 0.0
             limits.append((lo, hi))
-        return Gripper(ee, tuple(driven), tuple(limits), tuple(self._urdf_joints[j].child for j in fingers))
+        finger_links = tuple(self._urdf_joints[j].child for j in fingers)
+        conf = self._grippers.get(ee)
+        if conf is not None:  # [robot] grippers: the joint, its direction and the finger pads as configured
+            return Gripper(ee, (conf.joint,), (limits[driven.index(conf.joint)] if conf.joint in driven else
+                                               (min(conf.open, conf.closed), max(conf.open, conf.closed)),),
+                           tuple(conf.finger_links) or finger_links, float(conf.open), float(conf.closed))
+        if driven:
+            return Gripper(ee, tuple(driven), tuple(limits), finger_links, limits[0][1], limits[0][0])
+        return Gripper(ee, tuple(driven), tuple(limits), finger_links)
 
     # ----------------------------------------------------------------------------- kinematics
     def chain_inputs(self, q: np.ndarray) -> np.ndarray:

@@ -63,6 +63,10 @@ class Arm:
     gripper_index: int
     # Indices of this arm's other joints in the state vector (the ones whose name starts like the arm).
     joint_indices: tuple[int, ...]
+    # [robot] grippers: the joint's value fully open and fully closed (NaN: not configured, the joint is
+    # read in metres against [cot] gripper_closed_below_m / gripper_open_above_m).
+    open_value: float = float("nan")
+    closed_value: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -90,7 +94,9 @@ def resolve_arms(cfg: PipelineConfig) -> tuple[Arm, ...]:
     names = cfg.cot.arms or tuple(ee.split("_", 1)[0] for ee in ees)
     if len(names) != len(ees) or len(set(names)) != len(names):
         raise ConfigError(f"{where} arms: need one distinct name per [robot] end_effectors entry ({', '.join(ees)})")
-    if cfg.cot.gripper_joints:
+    if cfg.robot.grippers:
+        grippers = tuple(g.joint for g in cfg.robot.grippers)
+    elif cfg.cot.gripper_joints:
         grippers = cfg.cot.gripper_joints
         if len(grippers) != len(ees):
             raise ConfigError(f"{where} gripper_joints: need one per [robot] end_effectors entry ({', '.join(ees)})")
@@ -104,14 +110,15 @@ def resolve_arms(cfg: PipelineConfig) -> tuple[Arm, ...]:
             if not cands:
                 raise ConfigError(
                     f"{where} gripper_joints: no joint of arm '{name}' in [robot] joints has 'finger' or "
-                    f"'gripper' in its name; set [cot] gripper_joints"
+                    f"'gripper' in its name; set [robot] grippers (joint, open, closed) or [cot] gripper_joints"
                 )
             found.append(cands[0])
         grippers = tuple(found)
     arms = []
-    for name, ee, g in zip(names, ees, grippers, strict=True):
-        idx = tuple(i for i, j in enumerate(joints) if j.startswith(name) and j != g)
-        arms.append(Arm(name, ee, g, joints.index(g), idx))
+    for i, (name, ee, g) in enumerate(zip(names, ees, grippers, strict=True)):
+        idx = tuple(k for k, j in enumerate(joints) if j.startswith(name) and j != g)
+        conf = cfg.robot.grippers[i] if cfg.robot.grippers else None
+        arms.append(Arm(name, ee, g, joints.index(g), idx, *((conf.open, conf.closed) if conf else ())))
     return tuple(arms)
 
 

@@ -123,6 +123,25 @@ def object_position_before(inputs: CotInputs, label: str, frame: int) -> Vec3 | 
     return _median_position(reversed(inputs.frames[: frame + 1]), label)
 
 
+# A gripper configured in [robot] grippers counts as closed once it has travelled this fraction of the way
+# from open to closed, and as open again once back within OPEN_AGAIN_FRACTION of open (the Panda's
+# [cot] defaults, 0.036 and 0.038 m of 0.04 m, as fractions).
+CLOSED_FRACTION = 0.1
+OPEN_AGAIN_FRACTION = 0.05
+
+
+def gripper_signal(inputs: CotInputs, k: int, cot: CotConfig) -> tuple[np.ndarray, float, float]:
+    """Arm ``k``'s gripper as (signal, closed below, open above) for ``gripper_intervals``: a configured
+    gripper ([robot] grippers) as its openness 1 = open .. 0 = closed (either direction of its joint),
+    else its finger joint in metres against [cot] gripper_closed_below_m / gripper_open_above_m."""
+    arm = inputs.arms[k]
+    q = inputs.gripper(k)
+    if math.isnan(arm.open_value):
+        return q, cot.gripper_closed_below_m, cot.gripper_open_above_m
+    openness = (q - arm.closed_value) / (arm.open_value - arm.closed_value)
+    return openness, 1.0 - CLOSED_FRACTION, 1.0 - OPEN_AGAIN_FRACTION
+
+
 def _graspable(inputs: CotInputs, until: int, cot: CotConfig) -> list[str]:
     """Labels detected up to ``until``, without the destination (nothing grasps the plate)."""
     seen = dict.fromkeys(d.label for f in inputs.frames[: until + 1] for d in f.detections)
@@ -133,7 +152,7 @@ def grasp_events(inputs: CotInputs, cot: CotConfig) -> list[GraspEvent]:
     """Every gripper closing in the episode with the nearest object to its end effector."""
     events = []
     for k, arm in enumerate(inputs.arms):
-        for close, opened in gripper_intervals(inputs.gripper(k), cot.gripper_closed_below_m, cot.gripper_open_above_m):
+        for close, opened in gripper_intervals(*gripper_signal(inputs, k, cot)):
             ee = _ee_near(inputs, k, close)
             best: tuple[float, str] | None = None
             if ee is not None:

@@ -123,6 +123,10 @@ class GripperStates:
     axis: np.ndarray  # (F, E, 3) unit vector between the two finger links
     opening: np.ndarray  # (F, E) distance between the finger links (m)
     approach: np.ndarray  # (F, E, 3) unit vector from the arm's last joint towards the TCP, ⟂ axis
+    # (F, E) how far each gripper has closed, 0 = open .. 1 = closed (kinematics.Gripper.closure), NaN unknown.
+    closure: np.ndarray | None = None
+    # End effector -> why the grasp rule cannot use its gripper ("" entries left out).
+    unusable: tuple[tuple[str, str], ...] = ()
 
 
 def gripper_states(inp: GraphInputs, cfg: PipelineConfig) -> GripperStates:
@@ -130,10 +134,19 @@ def gripper_states(inp: GraphInputs, cfg: PipelineConfig) -> GripperStates:
     ees = list(cfg.robot.end_effectors)
     axis = np.full((n, len(ees), 3), np.nan)
     opening = np.full((n, len(ees)), np.nan)
+    closure = np.full((n, len(ees)), np.nan)
+    unusable: list[tuple[str, str]] = []
     tcp = inp.robot_positions[:, list(inp.layout.end_effector_nodes)]
     for e, ee in enumerate(ees):
         g = inp.model.gripper(ee)
-        if not g.joints or len(g.finger_links) != 2 or n == 0:
+        if g.joints and g.joints[0] in cfg.robot.joints and n:
+            closure[:, e] = g.closure(inp.q[:, cfg.robot.joints.index(g.joints[0])])
+        if not g.joints or len(g.finger_links) != 2:
+            unusable.append((ee, f"{len(g.finger_links)} finger links ({', '.join(g.finger_links) or 'none'}) and "
+                                 f"{'joint ' + g.joints[0] if g.joints else 'no gripper joint in [robot] joints'}; "
+                                 f"name the two finger pads in [robot] grippers"))
+            continue
+        if n == 0:
             continue
         d = inp.link_T[g.finger_links[1]][:, :3, 3] - inp.link_T[g.finger_links[0]][:, :3, 3]
         opening[:, e] = np.linalg.norm(d, axis=1)
@@ -146,7 +159,7 @@ def gripper_states(inp: GraphInputs, cfg: PipelineConfig) -> GripperStates:
             a -= np.einsum("fi,fi->f", a, np.nan_to_num(axis[:, e]))[:, None] * np.nan_to_num(axis[:, e])
             with np.errstate(invalid="ignore", divide="ignore"):
                 approach[:, e] = a / np.linalg.norm(a, axis=1, keepdims=True)
-    return GripperStates(tcp, axis, opening, approach)
+    return GripperStates(tcp, axis, opening, approach, closure, tuple(unusable))
 
 
 def held_by(points_base: np.ndarray | None, grippers: GripperStates, f: int, radius: float) -> int | None:

@@ -26,6 +26,7 @@ from annotator.perception.grasp import (
     voxel_means,
 )
 from annotator.perception.inputs import GraphInputs, frame_images
+from annotator.perception.plane import held_in_image, plane_depth_estimate
 
 
 def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[dict[str, list[Any]], dict[str, Any]]:
@@ -54,7 +55,9 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
     views: list[ObjectView] = []
     for f in range(len(inp.frame_index)):
         imgs = images(f)
-        image_ok = imgs.depth is not None and (not need_seg or imgs.segmentation is not None)
+        plane = g.depth == "plane"  # RGB-only (perception.plane): the colour image, no depth
+        image_ok = (imgs.rgb is not None if plane else imgs.depth is not None) and \
+            (not need_seg or imgs.segmentation is not None)
         if imgs.depth is not None:  # an all-zero depth image: its nodes are flagged; all of them: an error (run)
             stats["frames_with_depth"] += 1
             stats["frames_zero_depth"] += int(not np.any(imgs.depth > 0))
@@ -76,8 +79,11 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
         types = list(lay.types)
         labels = list(lay.labels)
         det_rows = []
-        for d in dets:
-            est = estimate_point(imgs.depth, K, d.bbox, d.mask, g.depth, g.min_depth_m, g.max_depth_m)
+        plane_held = held_in_image(K, T, [d.bbox for d in dets], grippers.tcp[f], grippers.closure[f]) \
+            if plane and g.grasp_radius_m > 0 and grippers.closure is not None else {}
+        for k_det, d in enumerate(dets):
+            est = plane_depth_estimate(K, T, d.bbox, imgs.height, g, plane_held.get(k_det), grippers.tcp[f]) if plane else \
+                estimate_point(imgs.depth, K, d.bbox, d.mask, g.depth, g.min_depth_m, g.max_depth_m)
             node = len(positions)
             ok, why = est.valid, est.reason
             p_base = np.full(3, np.nan)
@@ -87,7 +93,8 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
             if ok:
                 p_base = transform_points(T, np.asarray(est.point_cam))
                 pts = transform_points(T, est.points) if est.points is not None else None
-                held = held_by(pts, grippers, f, g.grasp_radius_m) if g.depth == "centroid" else None
+                held = held_by(pts, grippers, f, g.grasp_radius_m) if g.depth == "centroid" else \
+                    plane_held.get(k_det)
                 if held is not None:
                     p_base = inp.robot_positions[f, lay.end_effector_nodes[held]].copy()
                     method = "grasp"
@@ -124,4 +131,6 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
         cols["camera_poses"].append([{"camera": c, "T_base_cam": [float(v) for v in inp.camera_T[c][f].ravel()]}
                                      for c in cam_names if np.isfinite(inp.camera_T[c][f]).all()])
     stats["kept_through_occlusion"] = keep_through_occlusion(views, cols)
+    if grippers.unusable:  # the held-object rule is off for these end effectors: say why
+        stats["grasp_rule_off"] = dict(grippers.unusable)
     return cols, stats

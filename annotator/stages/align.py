@@ -39,6 +39,21 @@ CAMERA_KINDS = ("rgb", "depth", "segmentation", "truth")
 CLOCK_DISAGREE_NS = 1_000_000_000
 
 
+# With [align] state_max_gap_ms = 0, the largest joint-sample gap used is this many median periods of
+# the stream (a dropped message or two of jitter is bridged, a stalled stream is not).
+STATE_GAP_PERIODS = 3
+
+
+def state_max_gap_ns(cfg: PipelineConfig, stamps: npt.NDArray[np.int64]) -> tuple[int, str]:
+    """The largest gap (ns) between joint samples that may be used, and where it comes from: the
+    explicit ``[align] state_max_gap_ms``, else STATE_GAP_PERIODS median periods of ``stamps``."""
+    if cfg.align.state_max_gap_ms > 0:
+        return int(round(cfg.align.state_max_gap_ms * 1e6)), "[align] state_max_gap_ms"
+    period = al.median_period_ns(stamps) if stamps.size >= 2 else 0
+    return STATE_GAP_PERIODS * int(period), (f"{STATE_GAP_PERIODS} x the stream's median period "
+                                             f"{_ms(period)} ms")
+
+
 # ----------------------------------------------------------------------------- inputs
 @dataclass(frozen=True)
 class StreamSpec:
@@ -349,9 +364,9 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         streams_report[spec.name] = rep
 
     # Joint state: sampled at every frame stamp.
-    max_gap = int(round(cfg.align.state_max_gap_ms * 1e6))
     js_spec = StreamSpec("joint_state", cfg.streams.joint_state, True)
     js = load_joints(_stream_path(src, "joint_state", js_spec.topic), js_spec, clock_col, joints)
+    max_gap, gap_source = state_max_gap_ns(cfg, js.stamps.sorted_ns)
     warnings += _clock_warnings(js.stamps, clock)
     if not _overlaps(js.stamps.sorted_ns, t):
         raise _no_overlap_error(js.stamps, ref, clock)
@@ -364,7 +379,8 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     state_report = _stream_report(js.stamps, clock)
     state_report.update(
         mode=cfg.align.state,
-        max_gap_ms=cfg.align.state_max_gap_ms,
+        max_gap_ms=_ms(max_gap),
+        max_gap_from=gap_source,
         invalid=int(n - state.valid.sum()),
         outside=int(np.count_nonzero(state.gap_ns < 0)),
         gap_ms={"max": _ms(gaps.max()) if gaps.size else None,
@@ -376,7 +392,8 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     if state_report["invalid"]:
         warnings.append(
             f"{js_spec.topic}: state refused at {state_report['invalid']} frames "
-            f"({state_report['outside']} outside the stream, the rest a gap > {cfg.align.state_max_gap_ms} ms)"
+            f"({state_report['outside']} outside the stream, the rest a gap > {_ms(max_gap)} ms, {gap_source}); "
+            f"to accept longer gaps raise [align] state_max_gap_ms in {cfg.source}"
         )
     valid = required_ok & state.valid
 
@@ -388,13 +405,16 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         warnings += _clock_warnings(cmd.stamps, clock)
         if not _overlaps(cmd.stamps.sorted_ns, t):
             raise _no_overlap_error(cmd.stamps, ref, clock)
-        held = al.hold_previous(cmd.stamps.sorted_ns, cmd.values, t, max_gap)
+        cmd_gap, cmd_gap_source = state_max_gap_ns(cfg, cmd.stamps.sorted_ns)
+        held = al.hold_previous(cmd.stamps.sorted_ns, cmd.values, t, cmd_gap)
         blocks = al.blocks_between(cmd.stamps.sorted_ns, cmd.values, t)
         c_values, c_valid = held.values, held.valid
         c_stamp = np.where(held.valid, cmd.stamps.sorted_ns[np.clip(held.index, 0, None)], 0)
         command_report = _stream_report(cmd.stamps, clock)
         command_report.update(
             invalid=int(n - held.valid.sum()),
+            max_gap_ms=_ms(cmd_gap),
+            max_gap_from=cmd_gap_source,
             block_k=blocks.k,
             block_samples=int(blocks.count.sum()),
             incomplete_messages=cmd.incomplete,
@@ -402,7 +422,11 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
         if cmd.incomplete:
             warnings.append(f"{c_spec.topic}: {cmd.incomplete} messages lack a configured joint (left out)")
         if command_report["invalid"]:
-            warnings.append(f"{c_spec.topic}: no command in effect at {command_report['invalid']} frames")
+            warnings.append(
+                f"{c_spec.topic}: no command in effect at {command_report['invalid']} frames (a command holds for "
+                f"{_ms(cmd_gap)} ms, {cmd_gap_source}); to hold commands longer raise [align] state_max_gap_ms "
+                f"in {cfg.source}"
+            )
         valid &= c_valid
     else:
         empty = np.zeros((0, len(joints)))
