@@ -34,6 +34,8 @@ if TYPE_CHECKING:
 # ingest
 STREAMS_DIR = "streams"
 CAMERA_INFO_FILE = "camera_info.json"
+# camera_info.json's key of a camera's depth CameraInfo ([cameras.<name>] depth_info): "<name>.depth".
+DEPTH_INFO_SUFFIX = "depth"
 TF_STATIC_FILE = "tf_static.json"
 METADATA_FILE = "metadata.json"
 # align

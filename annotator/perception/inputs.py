@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ import numpy as np
 from annotator import artifacts
 from annotator.config import PipelineConfig
 from annotator.errors import GeometryError, WorkdirError
+from annotator.perception.registration import DepthRegistration, register_depth
 from annotator.workdir import Workdir
 
 
@@ -89,6 +90,8 @@ class GraphInputs:
     ingest_dir: Path
     # T_base_link (F, 4, 4) of every link FK was evaluated for (nodes, camera mounts, fingers).
     link_T: dict[str, np.ndarray]
+    # Cameras whose depth has intrinsics or a frame of its own ([cameras.<name>] depth_info, depth_frame).
+    registration: dict[str, DepthRegistration] = field(default_factory=dict)
 
     def rows(self, camera: str, kind: str) -> np.ndarray:
         """Ingest row per frame of stream ``<camera>.<kind>`` (-1 where unmatched or not configured)."""
@@ -149,9 +152,19 @@ def load_graph_inputs(episode: str, cfg: PipelineConfig, work: Workdir) -> Graph
             if cam == cfg.graph.camera:
                 raise
             missing[cam] = str(err)
+    depth_mounts: dict[str, Any] = {}
+    for cam, c in cfg.cameras.items():
+        if c.depth_frame and cam in mounts:
+            try:
+                depth_mounts[cam] = resolve_mount(model, tf_static, c.depth_frame, f"{tf_path} ([cameras.{cam}] depth_frame)")
+            except GeometryError as err:
+                if cam == cfg.graph.camera:
+                    raise
+                missing[cam] = str(err)
     fingers = [link for ee in cfg.robot.end_effectors for link in model.gripper(ee).finger_links]
     # Every link the stage needs, for every frame, in one batched FK call.
-    links = list(dict.fromkeys([*layout.links, *(m.link for m in mounts.values()), *fingers]))
+    links = list(dict.fromkeys([*layout.links, *(m.link for m in (*mounts.values(), *depth_mounts.values())),
+                                *fingers]))
     T_links = model.link_poses(q_safe, links) if n else np.zeros((0, len(links), 4, 4))
     link_T = {link: T_links[:, i] for i, link in enumerate(links)}
     robot = np.stack([link_T[link][:, :3, 3] for link in layout.links], axis=1) if n else \
@@ -176,9 +189,40 @@ def load_graph_inputs(episode: str, cfg: PipelineConfig, work: Workdir) -> Graph
             if not model.is_static(mount.link):
                 T[~state_valid] = np.nan
             camera_T[cam] = T
+    registration = _registrations(cfg, infos, info_path, mounts, depth_mounts, link_T, n)
     metadata = artifacts.read_optional_json(ingest_dir / artifacts.METADATA_FILE, {})
     return GraphInputs(episode, frames, frame_index, stamp_ns, q, state_valid, model, layout, robot, K, sizes,
-                         camera_T, missing, metadata, ingest_dir, link_T)
+                         camera_T, missing, metadata, ingest_dir, link_T, registration)
+
+
+def _registrations(cfg: PipelineConfig, infos: dict[str, Any], info_path: Path, mounts: dict[str, Any],
+                   depth_mounts: dict[str, Any], link_T: dict[str, np.ndarray], n: int) -> dict[str, DepthRegistration]:
+    """Per camera with depth_info or depth_frame: the depth K and T_color_depth of every frame."""
+    from annotator.geometry import invert_transform
+    from annotator.perception.backprojection import intrinsics_matrix
+
+    out: dict[str, DepthRegistration] = {}
+    for cam, c in cfg.cameras.items():
+        if not (c.depth_info or c.depth_frame) or cam not in mounts:
+            continue
+        info = infos.get(f"{cam}.{artifacts.DEPTH_INFO_SUFFIX}")
+        if c.depth_info:
+            if not info:
+                raise WorkdirError(f"{info_path}: no depth CameraInfo of camera '{cam}' ([cameras.{cam}] depth_info); "
+                                   f"rerun 'annotate ingest --force' with this pipeline")
+            K_d = intrinsics_matrix(info, f"{info_path}: camera '{cam}' depth ({c.depth_info})")
+            size = (int(info.get("width", 0)), int(info.get("height", 0)))
+        else:  # another frame, the colour intrinsics
+            K_d, size = None, (0, 0)
+        T = np.tile(np.eye(4), (n, 1, 1))
+        if cam in depth_mounts:
+            mc, md = mounts[cam], depth_mounts[cam]
+            T_base_c = link_T[mc.link] @ mc.T_link_frame
+            T_base_d = link_T[md.link] @ md.T_link_frame
+            T = np.stack([invert_transform(a) @ b for a, b in zip(T_base_c, T_base_d, strict=True)]) if n else \
+                np.zeros((0, 4, 4))
+        out[cam] = DepthRegistration(K_d if K_d is not None else np.full((3, 3), np.nan), size, T)
+    return out
 
 
 # ----------------------------------------------------------------------------- per-frame images
@@ -213,11 +257,30 @@ def frame_images(inp: GraphInputs, cfg: PipelineConfig, camera: str) -> Callable
             readers[kind] = inp.reader(camera, kind)
         return readers[kind]
 
+    reg = inp.registration.get(camera)
+
     def get(f: int) -> FrameImages:
         depth_fn = None
         stamp = int(inp.stamp_ns[f])
         w, h = inp.sizes.get(camera, (0, 0))
-        if rows["depth"][f] >= 0:
+        if rows["depth"][f] >= 0 and reg is not None:  # depth of its own: registered to colour when read
+            i = int(rows["depth"][f])
+
+            def depth_fn(i: int = i) -> np.ndarray:
+                raw = decode_depth(reader("depth").row(i), cam.depth_scale, f"{reader('depth').path} row {i}")
+                if reg.depth_size[0] and raw.shape != (reg.depth_size[1], reg.depth_size[0]):
+                    raise GeometryError(
+                        f"{reader('depth').path} row {i}: the depth image of camera '{camera}' is {raw.shape[1]}x"
+                        f"{raw.shape[0]} but its CameraInfo ([cameras.{camera}] depth_info {cam.depth_info}) says "
+                        f"{reg.depth_size[0]}x{reg.depth_size[1]}; point depth_info at the depth stream's CameraInfo")
+                K_d = reg.K_depth if np.isfinite(reg.K_depth).all() else inp.K[camera]
+                return register_depth(raw, K_d, inp.K[camera], reg.T_color_depth[f], (w, h))
+
+            stamp = int(reader("depth").row(i, ["stamp_ns"])["stamp_ns"])
+            if not (w and h):
+                raise GeometryError(f"camera '{camera}': the colour image's size is unknown (CameraInfo width/height "
+                                    f"0); depth cannot be registered to it: set [cameras.{camera}] info")
+        elif rows["depth"][f] >= 0:
             i = int(rows["depth"][f])
 
             def depth_fn(i: int = i) -> np.ndarray:
@@ -233,6 +296,12 @@ def frame_images(inp: GraphInputs, cfg: PipelineConfig, camera: str) -> Callable
 
                 def depth_fn(depth: np.ndarray = depth) -> np.ndarray:  # type: ignore[misc]
                     return depth
+            cw, ch = inp.sizes.get(camera, (0, 0))
+            if cw and ch and (w, h) != (cw, ch):
+                raise GeometryError(
+                    f"{reader('depth').path} row {i}: the depth image of camera '{camera}' is {w}x{h} but its colour "
+                    f"image {cw}x{ch}: depth is not registered to colour; set [cameras.{camera}] depth_info to the "
+                    f"depth stream's CameraInfo topic (and depth_frame to its frame)")
         rgb = seg = None
         if rows["rgb"][f] >= 0:
             r = int(rows["rgb"][f])

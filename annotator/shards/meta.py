@@ -137,6 +137,9 @@ def _camera_meta(work: Workdir, cfg: PipelineConfig, ep: str, cameras: list[Came
                     "shape": list(c.depth_shape or ()),
                     "dtype": "uint16",
                     "unit": "mm",
+                    # Depth with intrinsics / a frame of its own ([cameras.<name>] depth_info, depth_frame).
+                    **({"K": info.get(f"{c.name}.{artifacts.DEPTH_INFO_SUFFIX}", {}).get("K"),
+                        "frame": cam.depth_frame or cam.frame} if cam.depth_info or cam.depth_frame else {}),
                 }
                 if c.depth_encoding
                 else None

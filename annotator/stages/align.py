@@ -83,7 +83,9 @@ def stream_specs(cfg: PipelineConfig) -> list[StreamSpec]:
         for kind in CAMERA_KINDS:
             topic = getattr(cam, kind)
             if topic:
-                specs.append(StreamSpec(f"{cam_name}.{kind}", topic, kind in ("rgb", "depth")))
+                # In plane mode the graph camera's depth (if configured at all) is not needed for a valid frame.
+                plane = kind == "depth" and cam_name == cfg.graph.camera and cfg.graph.depth == "plane"
+                specs.append(StreamSpec(f"{cam_name}.{kind}", topic, kind in ("rgb", "depth") and not plane))
     if cfg.streams.truth_object_poses:
         specs.append(StreamSpec("truth_object_poses", cfg.streams.truth_object_poses, False))
     return specs

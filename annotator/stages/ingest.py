@@ -263,6 +263,11 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                     f"{log}: camera '{cam_name}' has no CameraInfo ({why}); add [cameras.{cam_name}] "
                     f'info = "<CameraInfo topic>" or intrinsics = [fx, fy, cx, cy] to {cfg.source}'
                 )
+        for cam_name, cam in cfg.cameras.items():  # a depth stream's own CameraInfo: "<camera>.depth"
+            if cam.depth_info:
+                topic = normalize_topic(cam.depth_info)
+                _check_topic(log, cfg, topics, topic, f"[cameras.{cam_name}] depth_info", INFO_TYPES)
+                info_topics.setdefault(topic, []).append(f"{cam_name}.{artifacts.DEPTH_INFO_SUFFIX}")
         tf_topic = normalize_topic(cfg.streams.tf_static) if cfg.streams.tf_static else ""
         if tf_topic and tf_topic in topics and topics[tf_topic].count > 0:
             _check_topic(log, cfg, topics, tf_topic, "[streams] tf_static", TF_TYPES)
@@ -326,6 +331,14 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                         f"{topics[w.plan.topic].count}; the log is damaged - re-record or repair it"
                     )
 
+            for cam_name, cam in cfg.cameras.items():
+                dinfo = cameras.get(f"{cam_name}.{artifacts.DEPTH_INFO_SUFFIX}")
+                if cam.depth_info and (dinfo is None or not _usable_K(dinfo["K"])):
+                    raise GeometryError(
+                        f"{log}: camera '{cam_name}': the CameraInfo on {cam.depth_info} ([cameras.{cam_name}] "
+                        f"depth_info) has no focal length (K = {dinfo['K'] if dinfo else []}); point depth_info at "
+                        f"the depth stream's CameraInfo topic in {cfg.source}"
+                    )
             # cameras without a usable CameraInfo: the configured intrinsics
             for cam_name, cam in cfg.cameras.items():
                 info = cameras.get(cam_name)
