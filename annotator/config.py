@@ -402,6 +402,9 @@ def _convert(tp: Any, value: Any, source: Path, path: list[str]) -> Any:
             raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
         return value
     if origin in (Union, types.UnionType):
+        given = [a for a in get_args(tp) if a is not type(None)]
+        if len(given) == 1:  # an optional key (None = not given): the value's own error
+            return _convert(given[0], value, source, path)
         for arg in get_args(tp):
             try:
                 return _convert(arg, value, source, path)

@@ -44,7 +44,7 @@ HOLD_BOX_MARGIN = 0.1
 # Gauss-Newton iterations of the box fit.
 PLANE_ITERATIONS = 12
 # The fitted object is at most this much taller (half height) than wide (radius).
-MAX_HALF_HEIGHT_PER_RADIUS = 4.0
+MAX_HALF_HEIGHT_PER_RADIUS = 10.0
 # A fit whose box is off the detection's by more than this (pixels) is no object resting on the plane.
 FIT_TOL_PX = 2.0
 # Bottom edges within this many pixels of the image's bottom border are cut by it.

@@ -200,6 +200,7 @@ def episode_tables(
                     f"{graph_path}: column '{src}' ({col.type}) cannot become shard column '{dst}' "
                     f"({schema.field(dst).type}): {err}"
                 ) from err
+        cols[C.GRAPH_NODE_POSITIONS] = _zero_unknown_positions(cols[C.GRAPH_NODE_POSITIONS])
         c_sl = cot_rows.slice(lo, n)
         cols[C.COT_TEXT] = c_sl.column("text")
         cols[C.COT_JSON] = c_sl.column("json")
@@ -217,3 +218,17 @@ def episode_tables(
                 ext.append([float(v) for v in m] if m is not None else None)
             cols[C.extrinsics_column(c.name)] = pa.array(ext, type=pa.list_(pa.float64(), 16))
         yield pa.table([cols[f.name] for f in schema], schema=schema)
+
+
+def _zero_unknown_positions(col: Any) -> Any:
+    """graph.node_positions with the unknown (NaN) coordinates of invalid nodes as 0: ``graph.node_valid``
+    says which nodes are known, and a trainer's tensors stay finite (NaN · 0 is NaN)."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    inner = arr.flatten()  # fixed_size_list<float32, 3>, the slice's own values
+    flat = inner.flatten().to_numpy(zero_copy_only=False)
+    if np.isfinite(flat).all():
+        return col
+    fixed = pa.FixedSizeListArray.from_arrays(pa.array(np.nan_to_num(flat, nan=0.0, posinf=0.0, neginf=0.0),
+                                                       type=inner.type.value_type), inner.type.list_size)
+    offsets = arr.offsets.to_numpy() - arr.offsets[0].as_py()
+    return pa.ListArray.from_arrays(pa.array(offsets, type=pa.int32()), fixed, type=arr.type)
