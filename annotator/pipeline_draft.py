@@ -12,7 +12,7 @@ guessed marked ``# GUESS:`` (with the evidence) and every value the logs cannot 
   called head, else the first; the detector ``sim`` where that camera has segmentation;
 - joints: the joint-state stream's names (a stream named ``*state*``, else the longest), less the
   joints that only ever repeat another (mimics); a JointState stream named ``*command*``/``*cmd*`` as
-  the commands; ``state_max_gap_ms`` three joint periods (at least the default 20 ms);
+  the commands; ``state_max_gap_ms`` three joint periods (at least 20 ms; the default, 0, derives the same from the data);
 - the base frame: the root of the tf_static tree; end effectors: the links the cameras hang from,
   other than the root (the wrist cameras' hands);
 - the clock: ``header`` unless the reference camera's header stamps are zero.

@@ -107,7 +107,7 @@ def test_every_key_is_documented_in_the_pipelines_readme() -> None:
     from annotator import config as c
 
     text = (ROOT / "pipelines" / "README.md").read_text()
-    sections = [c.RobotConfig, c.CameraConfig, c.StreamsConfig, c.AlignConfig, c.GraphConfig,
+    sections = [c.RobotConfig, c.GripperConfig, c.CameraConfig, c.StreamsConfig, c.AlignConfig, c.GraphConfig,
                 c.DetectorNoiseConfig, c.OpenAIConfig, c.CotConfig, c.ShardConfig]
     missing = []
     for cls in sections:

@@ -11,12 +11,11 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from annotator.config import load_pipeline
 from annotator.errors import ConfigError
-from conftest import ROOT, pipeline_text
+from tests.conftest import ROOT, pipeline_text
 
 HEAD_DEPTH = 'depth = "/head/depth/image_raw"\ninfo = "/head/color/camera_info"'
 

@@ -1,27 +1,28 @@
-"""Object nodes without depth (``[graph] depth = "plane"``): a detection's box on a known support surface.
+"""Object nodes without depth (``[graph] depth = "plane"``): a detection's box and a known support surface.
 
-An RGB-only camera sees where an object meets the surface it rests on: the bottom edge of its box. With
-the camera pose (FK + mount) and the surface's height ``[graph] support_z_m`` (the horizontal plane
-z = support_z_m in ``[robot] base_frame``, e.g. the table top), the ray through the middle of the box's
-bottom edge meets the plane at the object's *near contact* point. The object is modelled as an upright
-body of horizontal radius R and height H standing on the plane:
+An RGB-only camera sees an object's outline; with the camera pose (FK + mount), its K and the height of
+the horizontal surface the objects rest on (``[graph] support_z_m``: the plane z = support_z_m in
+``[robot] base_frame``, e.g. the table top), the box determines an upright object standing on that
+plane. ``plane_point`` solves for its centre (x, y), horizontal radius r and half height h (four
+unknowns) so that the object's outline, projected exactly under perspective, has the detection's box
+(four edges), by Gauss-Newton from a sphere on the box centre's ray:
 
-- R from the box's width at the contact's range: ``R = ½ (x2 − x1) · z / fx``;
-- the centre lies R beyond the near contact, away from the camera (horizontally);
-- the box's top edge is the body's far top rim (a camera above the objects looks down on them): the
-  point of the ray through the top edge's middle at horizontal distance ``|centre| + R`` from the camera
-  gives H (clamped to >= 0);
-- the node is the centre lifted by half the height: ``(centre_xy, support_z_m + H / 2)``.
+- ``cylinder`` (``[graph] plane_shape``, the default): an upright cylinder; its outline's box is the union
+  of the boxes of its top and bottom discs (flat discs: plates, boxes, cups);
+- ``ellipsoid``: an ellipsoid of revolution, whose outline is the conic of its dual quadric ``P Q* Pᵀ``
+  (fruit, balls).
 
-No object size or model is needed. Boxes cut by the image's bottom edge (the contact is not seen),
-bottom edges at or above the horizon of the plane, and points outside [min_depth_m, max_depth_m] give
-invalid nodes (kept, flagged with the reason). Objects on another object (a plate) sit higher than the
-plane by that object's height: the estimate is then low by as much.
+The node is ``(x, y, support_z_m + h)``. No object size or model is needed; what a box cannot tell is
+the object's extent along the line of sight, taken equal to its width: an elongated object seen
+lengthwise comes out taller and nearer than it is. Boxes cut by the image's bottom edge (the contact is
+not seen), boxes that do not look down onto the plane, boxes that no object resting on the plane fits
+within ``FIT_TOL_PX`` (the object rests on another surface, or ``support_z_m`` is wrong) and points
+outside [min_depth_m, max_depth_m] give invalid nodes (kept, flagged with the reason).
 
 Held objects (``held_in_image``): a gripper that is closed on something (its closure between
 ``HOLD_MIN_CLOSURE`` and ``HOLD_MAX_CLOSURE``: closing, but not closed on nothing) holds the smallest
 detected box that contains its TCP's image; that object's node goes to the end effector, as in the
-depth modes (the carried object is off the plane).
+depth modes (a carried object is off the plane).
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The per-frame Pose-Object Graph (Algorithm 1 of the paper) of one episode.
 
 Per frame of the ``[graph] camera``: detect (``[graph] detector``), place each detection in 3D from the
-depth image by ``[graph] depth`` (``perception.backprojection``), transform to the base frame, connect
+depth image by ``[graph] depth`` (``perception.backprojection``; RGB-only, ``plane``: from the box and the
+support plane, ``perception.plane``), transform to the base frame, connect
 (chain edges, end effector to every object). Invalid depth or a missing joint state keeps the node,
 flagged. The grasp and occlusion rules are ``perception.grasp``'s.
 """
@@ -46,16 +47,16 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
     cols: dict[str, list[Any]] = {k: [] for k in ("frame_index", "stamp_ns", "image_valid", "node_positions",
                                                    "node_types", "node_labels", "node_valid", "node_reason",
                                                    "edge_index", "detections", "camera_poses")}
-    stats = {"frames": len(inp.frame_index), "frames_without_image": 0, "frames_without_state": 0,
+    stats: dict[str, Any] = {"frames": len(inp.frame_index), "frames_without_image": 0, "frames_without_state": 0,
              "detections": 0, "invalid_detections": 0, "held_detections": 0, "object_nodes_per_frame_max": 0,
              "frames_with_depth": 0, "frames_zero_depth": 0}
     classes = set(g.classes)
     cam_names = [c for c in cfg.cameras if c in inp.camera_T]
     grippers = gripper_states(inp, cfg)
     views: list[ObjectView] = []
+    plane = g.depth == "plane"  # RGB-only (perception.plane): the colour image and the support plane, no depth
     for f in range(len(inp.frame_index)):
         imgs = images(f)
-        plane = g.depth == "plane"  # RGB-only (perception.plane): the colour image, no depth
         image_ok = (imgs.rgb is not None if plane else imgs.depth is not None) and \
             (not need_seg or imgs.segmentation is not None)
         if imgs.depth is not None:  # an all-zero depth image: its nodes are flagged; all of them: an error (run)

@@ -48,7 +48,7 @@ def state_max_gap_ns(cfg: PipelineConfig, stamps: npt.NDArray[np.int64]) -> tupl
     """The largest gap (ns) between joint samples that may be used, and where it comes from: the
     explicit ``[align] state_max_gap_ms``, else STATE_GAP_PERIODS median periods of ``stamps``."""
     if cfg.align.state_max_gap_ms > 0:
-        return int(round(cfg.align.state_max_gap_ms * 1e6)), "[align] state_max_gap_ms"
+        return int(round(cfg.align.state_max_gap_ms * 1e6)), "[align] state_max_gap_ms"  # the user's
     period = al.median_period_ns(stamps) if stamps.size >= 2 else 0
     return STATE_GAP_PERIODS * int(period), (f"{STATE_GAP_PERIODS} x the stream's median period "
                                              f"{_ms(period)} ms")
@@ -394,7 +394,7 @@ def run(episode: str, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
     if state_report["invalid"]:
         warnings.append(
             f"{js_spec.topic}: state refused at {state_report['invalid']} frames "
-            f"({state_report['outside']} outside the stream, the rest a gap > {_ms(max_gap)} ms, {gap_source}); "
+            f"({state_report['outside']} outside the stream, the rest a gap > {_ms(max_gap)} ms: {gap_source}); "
             f"to accept longer gaps raise [align] state_max_gap_ms in {cfg.source}"
         )
     valid = required_ok & state.valid
