@@ -226,8 +226,11 @@ def draft_pipeline(surveys: Sequence[LogSurvey]) -> str:
             for other in cam.info:
                 if other is not info:
                     out.append(f"# NOTE: also CameraInfo {other.topic} ({other.image}, frame {other.frame_id or '-'})")
-                    if other.image != info.image:
-                        out.append("# NOTE: the depth stream has intrinsics of its own: depth is not registered to colour")
+                    if other.image != info.image and cam.depth:
+                        out.append(f"depth_info = {_q(other.topic)}  # GUESS: the depth stream has intrinsics of its "
+                                   "own (not registered to colour)")
+                        if other.frame_id and cam.frame and other.frame_id != cam.frame:
+                            out.append(f"depth_frame = {_q(other.frame_id)}  # GUESS: the frame_id of {other.topic}")
         else:
             out.append("# TODO: no CameraInfo in the log: give intrinsics = [fx, fy, cx, cy]")
         if cam.frame:
@@ -283,7 +286,8 @@ def draft_pipeline(surveys: Sequence[LogSurvey]) -> str:
     if gcam is not None:
         out.append(f"camera = {_q(gcam.name)}  # GUESS: " + ("it has segmentation and depth" if gcam.segmentation else "it has depth" if gcam.depth else "the only colour camera"))
         if not gcam.depth:
-            out.append("# TODO: this camera has no depth topic; object nodes need depth")
+            out.append('depth = "plane"  # GUESS: the camera has no depth: objects are placed on their support surface')
+            out.append("# support_z_m = 0.75  # TODO: the height (m) of the table top in the base frame, then uncomment")
     out += [
         "",
         "[cot]",

@@ -442,6 +442,7 @@ def realsense_episode(tmp_path: Path, with_depth: bool) -> tuple[Workdir, Pipeli
         f'end_effectors = ["left_tcp"]\n[cameras.head]\nrgb = "{RS_COLOR}"\n{depth}\n'
         f'frame = "camera_color_optical_frame"\n[streams]\njoint_state = "/joint_states"\n'
         f'truth_object_poses = ""\n[graph]\ncamera = "head"\n'
+        + ("" if with_depth else 'depth = "plane"\nsupport_z_m = 0.0\n')  # RGB-only: a depth mode is refused
     )
     cfg = load_pipeline(toml)
     work = Workdir(tmp_path / "w")

@@ -20,10 +20,10 @@ from pathlib import Path
 from conftest import ROOT
 
 SAMPLE_DIGESTS = {
-    "data/shard-00000.parquet": "40f53959b5bb291c480c212bbdd79b101b6c85cd135733afe07e5c7d561dc51c",
+    "data/shard-00000.parquet": "bd036dd02446fbd75199a79e8ac67a0b3711445351228c6bbcb389c274ed7d72",
     "meta/episodes.jsonl": "624e32f942d91bc7b8f8e8f9ac194dde490aef0ec7e5e5e8dc90c52eee941e18",
     "meta/episodes_stats.jsonl": "57249aefa9e18a05dbd64fd0b10aa07a45ecb2690e8616bfaf53fe95960a2975",
-    "meta/info.json": "96607e726c674de711b972fca2e91bc739c9daf91681b8b5b505e177ad679a64",
+    "meta/info.json": "186f17f6c6de8afa593cda40e131577b0c8bba5c97a60b4dd4ea8ccc35afe1e5",
     "meta/split.json": "1c2f6942d2dd495dea63d8fb203e56ecf8a83224806035f85a48c250db7d47aa",
     "meta/stats.json": "3c558179da6cbb39dcc3469e3c798bf12d4c0a99ebeb1ac3e47af3f0aeaba6e8",
 }
