@@ -158,7 +158,8 @@ class GraphConfig:
     # `sim`: the noise model.
     noise: DetectorNoiseConfig = field(default_factory=DetectorNoiseConfig)
     # `centroid` mode: an object between the fingers of a closing gripper whose visible points come
-    # within this distance (m) of its end effector is held: its node goes to the end effector. 0: off.
+    # within this distance (m) of its end effector is held: its node goes to the end effector. 0: off (also
+    # the `plane` mode's held rule, perception.plane.held_in_image).
     grasp_radius_m: float = 0.05
 
 

@@ -172,10 +172,18 @@ def test_sim_log_with_depth_of_its_own_k_and_frame(registered_log: Path, sim_log
     nf_work, nf_ep = graph(registered_log, no_frame, "no_frame")
     assert evaluate_objects(nf_work, nf_ep).summary(False)["median_mm"] > ours["median_mm"] + 4.0  # 14.5 mm
 
-    # The shards say what the depth is: its own K and frame.
+    # The depth's own CameraInfo is kept, and the shards say what the depth is: its own K and frame.
     info = json.loads((work.episode_dir(episode) / "ingest" / "camera_info.json").read_text())
     w, h = info["head"]["width"], info["head"]["height"]
-    assert (info["head.depth"]["width"], info["head.depth"]["height"]) == (w // 2, h // 2) and info["head.depth"]["K"][0] == pytest.approx(info["head"]["K"][0] / 2)
+    assert (info["head.depth"]["width"], info["head.depth"]["height"]) == (w // 2, h // 2)
+    assert info["head.depth"]["K"][0] == pytest.approx(info["head"]["K"][0] / 2)
+    from annotator.shards.builder import build_shards
+
+    run_stage("cot", episode, cfg, work)
+    build_shards(work, cfg, [episode], tmp_path / "S")
+    meta = json.loads((tmp_path / "S" / "meta" / "info.json").read_text())["cameras"]["head"]
+    assert meta["depth"]["shape"] == [h // 2, w // 2] and meta["depth"]["frame"] == "head_depth_optical_frame"
+    assert meta["depth"]["K"] == info["head.depth"]["K"] and meta["K"] == info["head"]["K"]
 
     # The same log without depth_info: a depth image half the colour's size is a one-line error.
     shutil.rmtree(tmp_path / "registered")

@@ -138,7 +138,7 @@ def _camera_meta(work: Workdir, cfg: PipelineConfig, ep: str, cameras: list[Came
                     "dtype": "uint16",
                     "unit": "mm",
                     # Depth with intrinsics / a frame of its own ([cameras.<name>] depth_info, depth_frame).
-                    **({"K": info.get(f"{c.name}.{artifacts.DEPTH_INFO_SUFFIX}", {}).get("K"),
+                    **({"K": info.get(f"{c.name}.{artifacts.DEPTH_INFO_SUFFIX}", {}).get("K") or K,
                         "frame": cam.depth_frame or cam.frame} if cam.depth_info or cam.depth_frame else {}),
                 }
                 if c.depth_encoding
