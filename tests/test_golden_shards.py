@@ -35,7 +35,9 @@ SAMPLE_DIGESTS = {
     "data/shard-00000.parquet": "e439f11084b8bed445abde2555137606bee998289ecf6618c4d662831f959e88",
     "meta/episodes.jsonl": "fd79ebcf646488e987e03689548a60b4d2594fd8c2d3ff50b05976ca9a8f4d22",
     "meta/episodes_stats.jsonl": "57249aefa9e18a05dbd64fd0b10aa07a45ecb2690e8616bfaf53fe95960a2975",
-    "meta/info.json": "7b792f48611a85f2405ca3a18c56d923913fe0c333f1336faf17e973b3d43166",
+    # Re-recorded when #14's keys were added: info.json's copy of the pipeline gained depth_info,
+    # depth_frame, plane_shape, support_z_m and grippers (their defaults); every other file is pre-#12's.
+    "meta/info.json": "a600c31335c15ebdf667b2f7e4cf3ce33b2b51c42df81e20b28e20d5025cfe20",
     "meta/split.json": "1c2f6942d2dd495dea63d8fb203e56ecf8a83224806035f85a48c250db7d47aa",
     "meta/stats.json": "3c558179da6cbb39dcc3469e3c798bf12d4c0a99ebeb1ac3e47af3f0aeaba6e8",
 }

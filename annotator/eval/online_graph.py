@@ -71,7 +71,8 @@ class OnlineGraphBuilder:
         T = self.model.link_poses(np.asarray(q, dtype=np.float64)[None], self.links)
         link_T = {link: T[:, i] for i, link in enumerate(self.links)}
         robot = np.stack([link_T[link][:, :3, 3] for link in self.layout.links], axis=1)
-        grippers = gripper_states_from(self.model, self.layout, self.cfg.robot.end_effectors, link_T, robot)
+        grippers = gripper_states_from(self.model, self.layout, self.cfg.robot.end_effectors, link_T, robot,
+                                       np.asarray(q, dtype=np.float64)[None], self.cfg.robot.joints)
         T_cam = link_T[self.mount.link][0] @ self.mount.T_link_frame
         h, w = depth_mm.shape
         row = {"encoding": "16UC1", "width": w, "height": h, "step": 2 * w,
@@ -84,7 +85,7 @@ class OnlineGraphBuilder:
 
         dets = self.detector.detect(DetectorInput(self.episode, self.camera, frame_index, 0, w, h, None, seg_fn))
         dets = [d for d in dets if d.score >= g.min_score and (not self.classes or d.label in self.classes)]
-        fg = frame_graph(self.layout, robot[0], True, T_cam, self.K, depth, dets, g, grippers, 0)
+        fg = frame_graph(self.layout, robot[0], True, T_cam, self.K, depth, dets, g, grippers, 0, image_height=h)
         held: list[str | None] = [None] * len(self.layout.end_effector_nodes)
         for o in fg.objects:
             if o.held is not None:

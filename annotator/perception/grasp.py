@@ -124,26 +124,43 @@ class GripperStates:
     axis: np.ndarray  # (F, E, 3) unit vector between the two finger links
     opening: np.ndarray  # (F, E) distance between the finger links (m)
     approach: np.ndarray  # (F, E, 3) unit vector from the arm's last joint towards the TCP, ⟂ axis
+    # (F, E) how far each gripper has closed, 0 = open .. 1 = closed (kinematics.Gripper.closure), NaN unknown.
+    closure: np.ndarray | None = None
+    # End effector -> why the grasp rule cannot use its gripper ("" entries left out).
+    unusable: tuple[tuple[str, str], ...] = ()
 
 
 def gripper_states(inp: GraphInputs, cfg: PipelineConfig) -> GripperStates:
     """The episode's ``GripperStates`` from its forward kinematics."""
-    return gripper_states_from(inp.model, inp.layout, cfg.robot.end_effectors, inp.link_T, inp.robot_positions)
+    return gripper_states_from(inp.model, inp.layout, cfg.robot.end_effectors, inp.link_T, inp.robot_positions,
+                               inp.q, cfg.robot.joints)
 
 
 def gripper_states_from(model: Any, layout: Any, end_effectors: Sequence[str], link_T: dict[str, np.ndarray],
-                        robot_positions: np.ndarray) -> GripperStates:
+                        robot_positions: np.ndarray, q: np.ndarray | None = None,
+                        joints: Sequence[str] = ()) -> GripperStates:
     """``GripperStates`` of F frames from forward kinematics: ``link_T`` maps each finger link to its
     ``T_base_link`` (F, 4, 4), ``robot_positions`` (F, R, 3) are the layout's node positions (the graph
-    stage passes a whole episode, the closed-loop evaluation one live frame)."""
+    stage passes a whole episode, the closed-loop evaluation one live frame); ``q`` (F, J) the joint
+    vector in ``joints`` order, for each gripper's closure (NaN where not given)."""
     n = robot_positions.shape[0]
     ees = list(end_effectors)
     axis = np.full((n, len(ees), 3), np.nan)
     opening = np.full((n, len(ees)), np.nan)
+    closure = np.full((n, len(ees)), np.nan)
+    unusable: list[tuple[str, str]] = []
     tcp = robot_positions[:, list(layout.end_effector_nodes)]
+    joint_list = list(joints)
     for e, ee in enumerate(ees):
         g = model.gripper(ee)
-        if not g.joints or len(g.finger_links) != 2 or n == 0:
+        if q is not None and g.joints and g.joints[0] in joint_list and n:
+            closure[:, e] = g.closure(q[:, joint_list.index(g.joints[0])])
+        if not g.joints or len(g.finger_links) != 2:
+            unusable.append((ee, f"{len(g.finger_links)} finger links ({', '.join(g.finger_links) or 'none'}) and "
+                                 f"{'joint ' + g.joints[0] if g.joints else 'no gripper joint in [robot] joints'}; "
+                                 f"name the two finger pads in [robot] grippers"))
+            continue
+        if n == 0:
             continue
         d = link_T[g.finger_links[1]][:, :3, 3] - link_T[g.finger_links[0]][:, :3, 3]
         opening[:, e] = np.linalg.norm(d, axis=1)
@@ -156,7 +173,7 @@ def gripper_states_from(model: Any, layout: Any, end_effectors: Sequence[str], l
             a -= np.einsum("fi,fi->f", a, np.nan_to_num(axis[:, e]))[:, None] * np.nan_to_num(axis[:, e])
             with np.errstate(invalid="ignore", divide="ignore"):
                 approach[:, e] = a / np.linalg.norm(a, axis=1, keepdims=True)
-    return GripperStates(tcp, axis, opening, approach)
+    return GripperStates(tcp, axis, opening, approach, closure, tuple(unusable))
 
 
 def held_by(points_base: np.ndarray | None, grippers: GripperStates, f: int, radius: float) -> int | None:

@@ -1,7 +1,8 @@
 """The per-frame Pose-Object Graph (Algorithm 1 of the paper) of one episode.
 
 Per frame of the ``[graph] camera``: detect (``[graph] detector``), place each detection in 3D from the
-depth image by ``[graph] depth`` (``perception.backprojection``), transform to the base frame, connect
+depth image by ``[graph] depth`` (``perception.backprojection``; RGB-only, ``plane``: from the box and the
+support plane, ``perception.plane``), transform to the base frame, connect
 (chain edges, end effector to every object). Invalid depth or a missing joint state keeps the node,
 flagged. The grasp and occlusion rules are ``perception.grasp``'s.
 
@@ -33,6 +34,7 @@ from annotator.perception.grasp import (
     voxel_means,
 )
 from annotator.perception.inputs import GraphInputs, frame_images
+from annotator.perception.plane import held_in_image, plane_depth_estimate
 
 
 def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[dict[str, list[Any]], dict[str, Any]]:
@@ -49,16 +51,18 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
     cols: dict[str, list[Any]] = {k: [] for k in ("frame_index", "stamp_ns", "image_valid", "node_positions",
                                                    "node_types", "node_labels", "node_valid", "node_reason",
                                                    "edge_index", "detections", "camera_poses")}
-    stats = {"frames": len(inp.frame_index), "frames_without_image": 0, "frames_without_state": 0,
+    stats: dict[str, Any] = {"frames": len(inp.frame_index), "frames_without_image": 0, "frames_without_state": 0,
              "detections": 0, "invalid_detections": 0, "held_detections": 0, "object_nodes_per_frame_max": 0,
              "frames_with_depth": 0, "frames_zero_depth": 0}
     classes = set(g.classes)
     cam_names = [c for c in cfg.cameras if c in inp.camera_T]
     grippers = gripper_states(inp, cfg)
     views: list[ObjectView] = []
+    plane = g.depth == "plane"  # RGB-only (perception.plane): the colour image and the support plane, no depth
     for f in range(len(inp.frame_index)):
         imgs = images(f)
-        image_ok = imgs.depth is not None and (not need_seg or imgs.segmentation is not None)
+        image_ok = (imgs.rgb is not None if plane else imgs.depth is not None) and \
+            (not need_seg or imgs.segmentation is not None)
         if imgs.depth is not None:  # an all-zero depth image: its nodes are flagged; all of them: an error (run)
             stats["frames_with_depth"] += 1
             stats["frames_zero_depth"] += int(not np.any(imgs.depth > 0))
@@ -72,7 +76,8 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
         state_ok = bool(inp.state_valid[f])
         if not state_ok:
             stats["frames_without_state"] += 1
-        fg = frame_graph(lay, inp.robot_positions[f], state_ok, T_all[f], K, imgs.depth, dets, g, grippers, f)
+        fg = frame_graph(lay, inp.robot_positions[f], state_ok, T_all[f], K, imgs.depth, dets, g, grippers, f,
+                         image_height=imgs.height)
         det_rows = [o.row for o in fg.objects]
         for k, o in enumerate(fg.objects):
             est, ok, pts = o.estimate, o.row["valid"], o.points_base
@@ -100,6 +105,8 @@ def build_graphs(inp: GraphInputs, cfg: PipelineConfig, detector: Any) -> tuple[
         cols["camera_poses"].append([{"camera": c, "T_base_cam": [float(v) for v in inp.camera_T[c][f].ravel()]}
                                      for c in cam_names if np.isfinite(inp.camera_T[c][f]).all()])
     stats["kept_through_occlusion"] = keep_through_occlusion(views, cols)
+    if grippers.unusable:  # the held-object rule is off for these end effectors: say why
+        stats["grasp_rule_off"] = dict(grippers.unusable)
     return cols, stats
 
 
@@ -131,13 +138,14 @@ class FrameGraph:
 
 def frame_graph(layout: Any, robot_positions: np.ndarray, state_ok: bool, T_base_cam: np.ndarray, K: np.ndarray,
                 depth: np.ndarray | None, detections: Sequence[Any], graph: Any, grippers: GripperStates | None,
-                f: int) -> FrameGraph:
+                f: int, image_height: int | None = None) -> FrameGraph:
     """The graph of frame ``f`` (the row of ``grippers`` to use).
 
     ``robot_positions`` (R, 3): the layout's nodes in the base frame; ``state_ok``: whether the joint
     state is valid; ``T_base_cam``: the graph camera's pose (NaN if unknown); ``depth`` (H, W) metres;
     ``detections``: ``perception.detectors.Detection`` already filtered by score and class; ``graph``:
-    the ``[graph]`` config (depth mode, depth range, grasp radius).
+    the ``[graph]`` config (depth mode, depth range, grasp radius); ``image_height``: the colour image's
+    height in pixels (``plane`` mode, RGB-only: ``depth`` is None, nodes come from ``perception.plane``).
     """
     from annotator.geometry import transform_points
     from annotator.perception.backprojection import estimate_point
@@ -150,8 +158,18 @@ def frame_graph(layout: Any, robot_positions: np.ndarray, state_ok: bool, T_base
     types = list(layout.types)
     labels = list(layout.labels)
     objects: list[ObjectNode] = []
-    for d in detections:
-        est = estimate_point(depth, K, d.bbox, d.mask, graph.depth, graph.min_depth_m, graph.max_depth_m)
+    plane = graph.depth == "plane"
+    tcp = grippers.tcp[f] if grippers is not None else None
+    plane_held: dict[int, int] = {}
+    if plane and grippers is not None and grippers.closure is not None and graph.grasp_radius_m > 0:
+        plane_held = held_in_image(K, T_base_cam, [d.bbox for d in detections], grippers.tcp[f], grippers.closure[f])
+    for k_det, d in enumerate(detections):
+        if plane:
+            if image_height is None:
+                raise ValueError("frame_graph: plane mode needs image_height")
+            est = plane_depth_estimate(K, T_base_cam, d.bbox, image_height, graph, plane_held.get(k_det), tcp)
+        else:
+            est = estimate_point(depth, K, d.bbox, d.mask, graph.depth, graph.min_depth_m, graph.max_depth_m)
         node = len(positions)
         ok, why = est.valid, est.reason
         p_base = np.full(3, np.nan)
@@ -165,6 +183,8 @@ def frame_graph(layout: Any, robot_positions: np.ndarray, state_ok: bool, T_base
             pts = transform_points(T_base_cam, est.points) if est.points is not None else None
             if graph.depth == "centroid" and grippers is not None:
                 held = held_by(pts, grippers, f, graph.grasp_radius_m)
+            elif plane:
+                held = plane_held.get(k_det)
             if held is not None:
                 p_base = robot_positions[layout.end_effector_nodes[held]].copy()
                 method = "grasp"
