@@ -25,6 +25,7 @@ StateMode = Literal["interpolate", "previous", "nearest"]
 DetectorName = Literal["sim", "yolo-world", "precomputed"]
 DepthMode = Literal["center", "median", "centroid", "plane"]
 PlaneShape = Literal["cylinder", "ellipsoid"]
+TemporalMode = Literal["causal", "none"]
 GeneratorName = Literal["template", "openai"]
 SplitMode = Literal["none", "topic", "gap"]
 
@@ -122,8 +123,10 @@ class DetectorNoiseConfig:
     box_jitter_px: float = 0.0
     # Probability that the `sim` detector misses an object in a frame.
     miss_rate: float = 0.0
-    # Expected number of false-positive boxes per frame.
+    # Expected number of false-positive boxes per frame (mask-less, random place and label).
     false_positive_rate: float = 0.0
+    # The false boxes' scores are drawn uniformly in [low, high].
+    false_positive_scores: tuple[float, ...] = (0.3, 0.7)
     # Seed of the noise model (combined with the episode and frame for determinism).
     seed: int = 0
     # Whether the `sim` detector passes instance masks on (false: boxes only, like YOLO-World).
@@ -151,6 +154,13 @@ class GraphConfig:
     camera: str = "head"
     # Minimum detection score kept.
     min_score: float = 0.0
+    # Per-class minimum scores (label -> score); a label not listed uses min_score.
+    min_scores: dict[str, float] = field(default_factory=dict)
+    # Of boxes of one label overlapping by IoU above this, the best-scored stays; 1: keep duplicates.
+    nms_iou: float = 0.5
+    # "causal": object nodes fused over time per track, from that frame and earlier ones
+    # (perception/tracking.py); "none": every frame on its own.
+    temporal: TemporalMode = "causal"
     # `precomputed`: the JSON Lines file (relative to the TOML file).
     detections_file: str = ""
     # `yolo-world`: the local weights file (nothing is downloaded).
@@ -494,6 +504,7 @@ def _check(cfg: PipelineConfig, source: Path) -> None:
     _check_grippers(cfg, source)
     if cfg.align.state_max_gap_ms < 0:
         raise ConfigError(f"{source}: [align] state_max_gap_ms: must be >= 0 (0 = from the joint stream's rate)")
+    _check_graph(cfg, source)
     if cfg.graph.detector == "precomputed" and not cfg.graph.detections_file:
         raise ConfigError(f"{source}: [graph] detections_file: required when detector = 'precomputed'")
     if not cfg.robot.urdf.is_file():
@@ -546,3 +557,29 @@ def _check_grippers(cfg: PipelineConfig, source: Path) -> None:
                               f"{list(gr.finger_links)}")
     if cfg.cot.gripper_joints and tuple(cfg.cot.gripper_joints) != tuple(g.joint for g in grippers):
         raise ConfigError(f"{source}: [cot] gripper_joints: disagrees with [robot] grippers' joints; keep one of them")
+def _check_graph(cfg: PipelineConfig, source: Path) -> None:
+    """[graph] scores, NMS and [graph.noise]: finite numbers in their ranges (a NaN fails every test)."""
+    g, n = cfg.graph, cfg.graph.noise
+
+    def unit(value: float, key: str) -> None:
+        if not (0.0 <= value <= 1.0):
+            raise ConfigError(f"{source}: {key}: must be a number in [0, 1], got {value}")
+
+    unit(g.min_score, "[graph] min_score")
+    for label, score in g.min_scores.items():
+        unit(score, f"[graph.min_scores] {label}")
+        if g.classes and label not in g.classes:
+            raise ConfigError(f"{source}: [graph.min_scores] {label}: not one of [graph] classes "
+                              f"({', '.join(g.classes)})")
+    if not (0.0 < g.nms_iou <= 1.0):
+        raise ConfigError(f"{source}: [graph] nms_iou: must be in (0, 1] (1: no suppression), got {g.nms_iou}")
+    if not (0.0 <= n.box_jitter_px < 1e6):
+        raise ConfigError(f"{source}: [graph.noise] box_jitter_px: must be >= 0 pixels, got {n.box_jitter_px}")
+    unit(n.miss_rate, "[graph.noise] miss_rate")
+    if not (0.0 <= n.false_positive_rate <= 1000.0):
+        raise ConfigError(f"{source}: [graph.noise] false_positive_rate: must be a number of boxes per frame "
+                          f">= 0, got {n.false_positive_rate}")
+    lo_hi = n.false_positive_scores
+    if len(lo_hi) != 2 or not (0.0 <= lo_hi[0] <= lo_hi[1] <= 1.0):
+        raise ConfigError(f"{source}: [graph.noise] false_positive_scores: expected [low, high] with "
+                          f"0 <= low <= high <= 1, got {list(lo_hi)}")

@@ -28,6 +28,10 @@ from annotator.geometry import invert_transform, make_transform, quat_xyzw_to_ma
 # --------------------------------------------------------------------------------- the robot model
 
 
+# RobotModel.from_config's per-process cache (the latest model built).
+_MODELS: dict[tuple[Any, ...], RobotModel] = {}
+
+
 @dataclass(frozen=True)
 class Mimic:
     joint: str
@@ -133,9 +137,25 @@ class RobotModel:
 
     @classmethod
     def from_config(cls, robot: Any) -> RobotModel:
-        """From a ``RobotConfig`` (``[robot]``)."""
-        return cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints,
-                   getattr(robot, "grippers", ()))
+        """From a ``RobotConfig`` (``[robot]``). Models are read-only once built: one per URDF file (path,
+        size, modification time) and ``[robot]`` keys is kept for the process (parsing the URDF costs more
+        than an episode's FK)."""
+        urdf = Path(robot.urdf)
+        try:
+            st = urdf.stat()
+            stamp: tuple[int, int] | None = (st.st_size, st.st_mtime_ns)
+        except OSError:
+            stamp = None  # the constructor names the missing file
+        key = (str(urdf), stamp, robot.base_frame, tuple(robot.joints), tuple(robot.end_effectors),
+               tuple(robot.graph_joints), repr(getattr(robot, "grippers", ())))
+        model = _MODELS.get(key) if stamp is not None else None
+        if model is None:
+            model = cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints,
+                        getattr(robot, "grippers", ()))
+            if stamp is not None:
+                _MODELS.clear()  # one robot per run: keep the latest only
+                _MODELS[key] = model
+        return model
 
     # ----------------------------------------------------------------------------- structure
     def _resolve(self, param: str, col: dict[str, int], depth: int) -> tuple[int, float, float]:
@@ -261,8 +281,15 @@ class RobotModel:
         th = torch.from_numpy(self.chain_inputs(q))
         names = [*links, self.base_frame]
         idx = self._chain.get_frame_indices(*names)
-        with torch.no_grad():
-            all_T = self._chain.forward_kinematics_tensor(th)
+        # One thread: a batch of an episode's frames gains nothing from more, and on a busy machine torch's
+        # worker threads spin-wait (measured: 50x the wall time on 2 shared cores); also run-to-run identical.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                all_T = self._chain.forward_kinematics_tensor(th)
+        finally:
+            torch.set_num_threads(threads)
         T = all_T[idx].permute(1, 0, 2, 3).numpy()  # (F, L+1, 4, 4), root frame
         T_base_root = invert_transform(T[:, -1])
         return np.einsum("fij,fljk->flik", T_base_root, T[:, :-1])

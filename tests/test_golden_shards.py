@@ -5,6 +5,12 @@ must give exactly these files. The digests were recorded from the shards written
 refactor (moving modules must not change one byte of output). If a deliberate change of the data moves
 them, record the new digests here in the same commit and say why in its message.
 
+Moved deliberately by issue 16 (graph v2): the default ``[graph] temporal = "causal"`` fuses object nodes
+over time (the graph's detections, hence the CoT and the shard's ``detections``/``cot.json`` columns), and
+the new ``[graph]`` keys are in the configuration (``meta/info.json``). With ``temporal = "none"`` the
+shard differs from the pre-issue-16 one only by float round-off in those two columns (<= 3.4e-14 m, the
+compiled centroid kernel's order of sums) and the pipeline hash.
+
 Three values in the shards depend on where the checkout lies (the log's and the URDF's absolute
 paths in meta/, and the pipeline hash computed over them), so the digests are taken with those
 values masked: the JSON files with the checkout's path and the pipeline hash replaced by
@@ -32,7 +38,7 @@ from conftest import ROOT
 from annotator.shards.columns import PIPELINE_HASH_KEY
 
 SAMPLE_DIGESTS = {
-    "data/shard-00000.parquet": "e439f11084b8bed445abde2555137606bee998289ecf6618c4d662831f959e88",
+    "data/shard-00000.parquet": "36621187d5d9a2b09cef6b42a162f7296cc3581a9245076df25c4e37b6b95eb8",
     "meta/episodes.jsonl": "fd79ebcf646488e987e03689548a60b4d2594fd8c2d3ff50b05976ca9a8f4d22",
     "meta/episodes_stats.jsonl": "57249aefa9e18a05dbd64fd0b10aa07a45ecb2690e8616bfaf53fe95960a2975",
     # Re-recorded when #14's keys were added: info.json's copy of the pipeline gained depth_info,

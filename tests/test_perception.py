@@ -247,7 +247,9 @@ def test_sim_detector_boxes_masks_and_class_filter() -> None:
     out = det.detect(_seg_input(seg))
     assert [d.label for d in out] == ["tomato", "egg"]  # classes order; absent fish not reported
     assert out[0].bbox == (20.0, 5.0, 31.0, 10.0) and out[0].score == 1.0
-    assert out[0].mask is not None and out[0].mask.sum() == 55
+    assert out[0].mask is None and out[0].pixels is not None and len(out[0].pixels) == 55
+    m = out[0].mask_image(60, 40)
+    assert m is not None and np.array_equal(m, seg == 2)
     with pytest.raises(DetectorError, match="classes"):
         SimDetector({1: "egg"}, [])
 
@@ -272,10 +274,10 @@ def test_sim_detector_noise_is_seeded_and_emulates_a_real_detector() -> None:
     counts = [len(misses.detect(_seg_input(seg, f))) for f in range(200)]
     assert 0.4 < 1 - np.mean(counts) / 5 < 0.6
     fp = SimDetector(labels, classes, _noise(false_positive_rate=1.0, seed=1), "ep")
-    extra = [d for f in range(200) for d in fp.detect(_seg_input(seg, f)) if d.mask is None]
+    extra = [d for f in range(200) for d in fp.detect(_seg_input(seg, f)) if d.pixel_index() is None]
     assert 150 < len(extra) < 250 and all(d.score < 0.7 for d in extra)
     boxes_only = SimDetector(labels, classes, _noise(masks=False), "ep").detect(_seg_input(seg))
-    assert len(boxes_only) == 5 and all(d.mask is None for d in boxes_only)
+    assert len(boxes_only) == 5 and all(d.pixel_index() is None for d in boxes_only)
 
 
 def _write_jsonl(path: Path, lines: list[object]) -> Path:

@@ -57,7 +57,7 @@ def test_sim_detector_reports_exactly_the_wanted_ids_present() -> None:
     present = set(np.unique(seg).tolist())
     assert [d.label for d in out] == [labels[i] for i in (7, 2) if i in present]  # classes order; no apple
     assert out[0].bbox == (0.0, 0.0, 1.0, 1.0) and out[1].bbox == (4.0, 3.0, 10.0, 9.0)
-    assert out[1].mask is not None and np.array_equal(out[1].mask, seg == 2)
+    assert out[1].pixels is not None and np.array_equal(out[1].mask_image(40, 30), seg == 2)
 
 
 def test_binary_array_equals_pa_array() -> None:

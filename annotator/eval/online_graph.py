@@ -4,8 +4,11 @@ Forward kinematics (``kinematics.RobotModel``), the camera mount (``kinematics.r
 ``sim`` detector with the pipeline's noise model (``perception.detectors.SimDetector``), the depth
 decoder (``perception.images.decode_depth``) and the per-frame graph with its grasp rule
 (``perception.frame_graph``) are the ones ``annotate graph`` runs; only the inputs differ: the live
-joint state and the rendered depth and segmentation instead of the work folder's tables. The
-episode-level rule that looks at later frames (``keep_through_occlusion``) cannot run live.
+joint state and the rendered depth and segmentation instead of the work folder's tables. The box filter
+(``perception.boxes``) and, with ``[graph] temporal = "causal"``, the causal tracker
+(``perception.tracking``, one per builder: one episode, steps in order) are the graph stage's too; the
+episode-level rule that looks at later frames (``keep_through_occlusion``, ``temporal = "none"``) cannot
+run live.
 """
 
 from __future__ import annotations
@@ -59,9 +62,16 @@ class OnlineGraphBuilder:
         self.detector = SimDetector(labels, g.classes, g.noise, episode, "the simulated scene")
         self.episode = episode
         self.classes = set(g.classes)
+        from annotator.perception.tracking import Tracker
+
+        # One tracker per episode ([graph] temporal = "causal"): the online graph fuses objects over time
+        # exactly as the graph stage does (causal: nothing of later steps is needed).
+        self.tracker = Tracker(g.classes) if g.temporal == "causal" else None
 
     def build(self, q: np.ndarray, depth_mm: np.ndarray, segmentation: np.ndarray, frame_index: int) -> LiveGraph:
         """The graph at joint state ``q`` ([robot] joints order) from the camera's depth and ids."""
+        from annotator.eval.env import CONTROL_FPS
+        from annotator.perception.boxes import filter_detections
         from annotator.perception.detectors import DetectorInput
         from annotator.perception.grasp import gripper_states_from
         from annotator.perception.images import decode_depth
@@ -84,8 +94,9 @@ class OnlineGraphBuilder:
             return seg
 
         dets = self.detector.detect(DetectorInput(self.episode, self.camera, frame_index, 0, w, h, None, seg_fn))
-        dets = [d for d in dets if d.score >= g.min_score and (not self.classes or d.label in self.classes)]
-        fg = frame_graph(self.layout, robot[0], True, T_cam, self.K, depth, dets, g, grippers, 0, image_height=h)
+        dets, _ = filter_detections(dets, w, h, g.classes, g.min_score, g.min_scores, g.nms_iou)
+        fg = frame_graph(self.layout, robot[0], True, T_cam, self.K, depth, dets, g, grippers, 0, self.tracker,
+                         frame_index / CONTROL_FPS, image_height=h)
         held: list[str | None] = [None] * len(self.layout.end_effector_nodes)
         for o in fg.objects:
             if o.held is not None:

@@ -32,7 +32,7 @@ returned with ``valid=False``, NaN coordinates and a reason.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -109,6 +109,8 @@ class DepthEstimate:
     points: np.ndarray | None = field(default=None, compare=False, repr=False)
     # ``centroid`` mode: fraction of the mask's outline where something nearer hides the object.
     occluded: float = 0.0
+    # ``centroid`` mode (compiled kernel): the points' bounding box (2, 3): per-axis minimum, maximum.
+    bounds: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 def _invalid(reason: str, n: int = 0) -> DepthEstimate:
@@ -165,6 +167,27 @@ def foreground_mask(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], min
     return mask
 
 
+def foreground_pixels(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], min_depth: float,
+                      max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """``mask_nonzero(foreground_mask(...))`` (the same arrays) without a full-image mask."""
+    h, w = depth.shape
+    c0, c1, r0, r1 = _box_pixels(bbox, w, h, 0.5)
+    core = depth[r0:r1, c0:c1]
+    ok = valid_depth(core, min_depth, max_depth)
+    if not ok.any():
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty
+    z_ref = float(np.median(core[ok]))
+    x1, y1, x2, y2 = (float(b) for b in bbox)
+    size_m = max(x2 - x1, y2 - y1) * z_ref / K[0, 0]
+    c0, c1, r0, r1 = _box_pixels(bbox, w, h)
+    box = depth[r0:r1, c0:c1]
+    with np.errstate(invalid="ignore"):
+        keep = valid_depth(box, min_depth, max_depth) & (np.abs(box - z_ref) <= max(0.5 * size_m, MIN_BAND_M))
+    rr, cc = np.nonzero(keep)
+    return rr + r0, cc + c0
+
+
 def estimate_point(
     depth: np.ndarray | None,
     K: np.ndarray,
@@ -218,16 +241,23 @@ def _median(x: np.ndarray) -> float:
 
 def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.ndarray | None,
               min_depth: float, max_depth: float) -> DepthEstimate:
-    h, w = depth.shape
     if mask is None:
         mask = foreground_mask(depth, K, bbox, min_depth, max_depth)
         what = "in the box"
     else:
         what = "in the mask"
-    rows, cols = nz = mask_nonzero(mask)
+    nz = mask_nonzero(mask)
+    return centroid_estimate(depth, K, nz, _window(depth, mask, nz), what, min_depth, max_depth)
+
+
+def centroid_estimate(depth: np.ndarray, K: np.ndarray, nz: tuple[np.ndarray, np.ndarray], win: _Window | None,
+                      what: str, min_depth: float, max_depth: float) -> DepthEstimate:
+    """The ``centroid`` mode from a mask's pixels ``nz`` (rows, cols in row-major order) and its window
+    (``_window``). The reference of the compiled ``perception.kernels.centroid_pixels``."""
+    rows, cols = nz
     d = depth[rows, cols].astype(np.float64)
     ok = valid_depth(d, min_depth, max_depth)
-    if not ok.any():
+    if not ok.any() or win is None:
         return _invalid(_reason_for(d, min_depth, max_depth, what) if d.size else f"empty mask {what}", 0)
     rows, cols, d = rows[ok], cols[ok], d[ok]
     med = _median(d)
@@ -238,9 +268,9 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
     # A pixel sees an area ∝ z² across its ray: weighting by z² makes the mean an area mean (what the
     # ellipsoid argument assumes) instead of favouring the near side of large, tilted surfaces.
     weights = d * d
-    c_vis = (pts * weights[:, None]).sum(axis=0) / weights.sum()
+    c_vis = (weights @ pts) / weights.sum()  # a matrix product: axis-0 sums of (N, 3) are slow in numpy
     u, v = project(c_vis[None], K)[0]
-    z_s = _surface_depth(depth, mask, u, v, min_depth, max_depth, rows, cols, d)
+    z_s = _surface_depth(depth, win, u, v, min_depth, max_depth, rows, cols, d)
     z_c = float(c_vis[2])
     correction = max(0.0, 3.0 * (z_c - z_s))  # from the mean's depth to the centre: 2 (z_c − z_s)
     ray = c_vis / z_c
@@ -248,16 +278,16 @@ def _centroid(depth: np.ndarray, K: np.ndarray, bbox: Sequence[float], mask: np.
     # the ray: the largest distance of a point from the points' mean, without its part along the ray.
     half_extent = 0.0
     if len(pts) > 1:
-        q = pts - pts.mean(axis=0)
+        q = pts - (np.ones(len(pts)) @ pts) / len(pts)
         along = q @ (ray / math.sqrt(float(ray @ ray)))
         half_extent = math.sqrt(max(float(np.max(np.einsum("ij,ij->i", q, q) - along * along)), 0.0))
     correction = min(correction, 3.0 * half_extent) if len(pts) > 1 else 0.0
     z = z_s + correction if correction > 0.0 else z_c
     p = ray * z
-    win = _window(depth, mask, nz)
-    occ = occluded_fraction(depth, mask, min_depth, max_depth, nz, win)
+    edges = _edges(win)
+    occ = occluded_fraction(depth, win.mask, min_depth, max_depth, nz, win, edges)
     if occ > AMODAL_MIN_OCCLUDED and len(pts) > 1:  # partly hidden: the visible mean is pulled off-centre
-        sil = silhouette_points(depth, mask, min_depth, max_depth, nz, win)
+        sil = silhouette_points(depth, win.mask, min_depth, max_depth, nz, win, edges)
         centre = _amodal_centre(K, sil, rows, cols, pts)
         if centre is not None:
             p, z = centre, float(centre[2])
@@ -281,60 +311,70 @@ class _Window:
 
 
 def _window(depth: np.ndarray, mask: np.ndarray, nz: tuple[np.ndarray, np.ndarray]) -> _Window | None:
+    """The window of ``mask`` whose pixels are ``nz``."""
     rows, cols = nz
     if rows.size == 0:
         return None
     r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols.min()), int(cols.max()) + 1  # rows are sorted
-    H, W = mask.shape
+    H, W = depth.shape
+    box = mask[r0:r1, c0:c1]
     pad_m = np.zeros((r1 - r0 + 2, c1 - c0 + 2), dtype=bool)
-    pad_m[1:-1, 1:-1] = mask[r0:r1, c0:c1]
+    pad_m[1:-1, 1:-1] = box
     pad_d = np.full(pad_m.shape, np.nan)
     rr0, rr1, cc0, cc1 = max(r0 - 1, 0), min(r1 + 1, H), max(c0 - 1, 0), min(c1 + 1, W)
     pad_d[rr0 - r0 + 1: rr1 - r0 + 1, cc0 - c0 + 1: cc1 - c0 + 1] = depth[rr0:rr1, cc0:cc1]
-    return _Window(r0, c0, mask[r0:r1, c0:c1], depth[r0:r1, c0:c1], pad_m, pad_d)
+    return _Window(r0, c0, box, depth[r0:r1, c0:c1], pad_m, pad_d)
 
 
 _DIRECTIONS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=np.uint8)
 
 
-def _neighbours(win: _Window) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
-    """Per 4-neighbour direction (dy, dx): the neighbour's mask and depth at every pixel of the box."""
-    h, w = win.mask.shape
-    for dy, dx in _DIRECTIONS:
-        yield (dy, dx, win.pad_mask[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w],
-               win.pad_depth[1 + dy: 1 + dy + h, 1 + dx: 1 + dx + w])
+def _edges(win: _Window) -> tuple[np.ndarray, np.ndarray]:
+    """Padded-window coordinates (rows, cols; row-major) of the mask's edge pixels: those with a
+    4-neighbour outside the mask (an erosion by the 4-cross; the ring is outside)."""
+    import cv2
+
+    m = win.pad_mask.view(np.uint8)
+    inner = cv2.erode(m, _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    r, c = np.nonzero(m > inner)
+    return r, c
 
 
 def occluded_fraction(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
-                      nz: tuple[np.ndarray, np.ndarray] | None = None, win: _Window | None = None) -> float:
+                      nz: tuple[np.ndarray, np.ndarray] | None = None, win: _Window | None = None,
+                      edges: tuple[np.ndarray, np.ndarray] | None = None) -> float:
     """Fraction of the mask's edge pixels that have a 4-neighbour outside the mask which is nearer (by
     ``OCCLUSION_STEP_M``) with valid depth: the object continues behind something there.
-    ``nz``: ``mask_nonzero(mask)``, ``win``: its ``_window``, when the caller has them."""
+    ``nz``: ``mask_nonzero(mask)``, ``win``: its ``_window``, ``edges``: ``_edges(win)``, when the
+    caller has them. Only the edge pixels are tested."""
     win = win or _window(depth, mask, mask_nonzero(mask) if nz is None else nz)
     if win is None:
         return 0.0
-    edge = np.zeros_like(win.mask)
-    occ = np.zeros_like(win.mask)
+    r, c = _edges(win) if edges is None else edges
+    if r.size == 0:
+        return 0.0
+    # The pixel's own depth in the image's dtype, as ``depth - step`` is computed there.
+    limit = win.depth[r - 1, c - 1] - OCCLUSION_STEP_M
+    occ = np.zeros(r.size, dtype=bool)
     with np.errstate(invalid="ignore"):
-        for _dy, _dx, nm, nd in _neighbours(win):
-            out = win.mask & ~nm
-            edge |= out
-            nearer = nd < win.depth - OCCLUSION_STEP_M
-            occ |= out & nearer & valid_depth(nd, min_depth, max_depth)
-    n = int(edge.sum())
-    return float(occ.sum()) / n if n else 0.0
+        for dy, dx in _DIRECTIONS:
+            nd = win.pad_depth[r + dy, c + dx]
+            occ |= ~win.pad_mask[r + dy, c + dx] & (nd < limit) & valid_depth(nd, min_depth, max_depth)
+    return float(np.count_nonzero(occ)) / r.size
 
 
-def _surface_depth(depth: np.ndarray, mask: np.ndarray, u: float, v: float, min_depth: float,
+def _surface_depth(depth: np.ndarray, win: _Window, u: float, v: float, min_depth: float,
                    max_depth: float, rows: np.ndarray, cols: np.ndarray, d: np.ndarray) -> float:
     """Depth of the object's surface at (u, v): bilinear over the 4 neighbours when all are on the
-    object, else the nearest kept pixel."""
+    object (the mask, read through its window), else the nearest kept pixel."""
     h, w = depth.shape
     i0, j0 = int(math.floor(u)), int(math.floor(v))
     if 0 <= i0 < w - 1 and 0 <= j0 < h - 1:
         quad = depth[j0:j0 + 2, i0:i0 + 2].astype(np.float64)
-        mq = mask[j0:j0 + 2, i0:i0 + 2]
-        if mq.all() and valid_depth(quad, min_depth, max_depth).all():
+        jj, ii = j0 - win.r0 + 1, i0 - win.c0 + 1  # the quad in the padded window (False beyond it)
+        inside = 0 <= jj <= win.pad_mask.shape[0] - 2 and 0 <= ii <= win.pad_mask.shape[1] - 2
+        if inside and win.pad_mask[jj:jj + 2, ii:ii + 2].all() and valid_depth(quad, min_depth, max_depth).all():
             a, b = u - i0, v - j0
             return float((1 - b) * ((1 - a) * quad[0, 0] + a * quad[0, 1]) + b * ((1 - a) * quad[1, 0] + a * quad[1, 1]))
     k = int(np.argmin((cols - u) ** 2 + (rows - v) ** 2))
@@ -352,20 +392,24 @@ AMODAL_OUTSIDE = 1.3
 
 
 def silhouette_points(depth: np.ndarray, mask: np.ndarray, min_depth: float, max_depth: float,
-                      nz: tuple[np.ndarray, np.ndarray] | None = None, win: _Window | None = None) -> np.ndarray:
+                      nz: tuple[np.ndarray, np.ndarray] | None = None, win: _Window | None = None,
+                      edges: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Sub-pixel points (N, 2) in K's convention on the mask's outline where the object meets something
     not nearer (by ``OCCLUSION_STEP_M``) with valid depth: the object's own silhouette, not an occluder's
-    edge, the image border or a hole in the depth. ``nz`` / ``win`` as for ``occluded_fraction``."""
+    edge, the image border or a hole in the depth. Per direction (up, down, left, right), row-major.
+    ``nz`` / ``win`` / ``edges`` as for ``occluded_fraction``."""
     win = win or _window(depth, mask, mask_nonzero(mask) if nz is None else nz)
     if win is None:
         return np.zeros((0, 2))
-    d0 = win.depth.astype(np.float64)
+    r, c = _edges(win) if edges is None else edges
+    limit = win.pad_depth[r, c] - OCCLUSION_STEP_M
+    u0, v0 = c + (win.c0 - 1), r + (win.r0 - 1)
     out = []
     with np.errstate(invalid="ignore"):
-        for dy, dx, nm, nd in _neighbours(win):
-            edge = win.mask & ~nm & valid_depth(nd, min_depth, max_depth) & ~(nd < d0 - OCCLUSION_STEP_M)
-            rr, cc = np.nonzero(edge)
-            out.append(np.stack([cc + win.c0 + 0.5 * dx, rr + win.r0 + 0.5 * dy], axis=1))
+        for dy, dx in _DIRECTIONS:
+            nd = win.pad_depth[r + dy, c + dx]
+            sel = ~win.pad_mask[r + dy, c + dx] & valid_depth(nd, min_depth, max_depth) & ~(nd < limit)
+            out.append(np.stack([u0[sel] + 0.5 * dx, v0[sel] + 0.5 * dy], axis=1))
     return np.concatenate(out).astype(np.float64)
 
 
@@ -399,9 +443,13 @@ def _amodal_centre(K: np.ndarray, sil: np.ndarray, rows: np.ndarray, cols: np.nd
     ray /= np.linalg.norm(ray)
     A = np.stack([np.ones_like(du), du, dv, -np.sqrt(np.clip(1.0 - rho2, 0.0, 1.0))], axis=1)
     along = pts @ ray
-    (t0, _, _, c), *_ = np.linalg.lstsq(A, along, rcond=None)
+    # Least squares by the normal equations (4 unknowns; lstsq's SVD costs more than the rest together).
+    try:
+        t0, _, _, c = np.linalg.solve(A.T @ A, A.T @ along)
+    except np.linalg.LinAlgError:
+        (t0, _, _, c), *_ = np.linalg.lstsq(A, along, rcond=None)
     # The centre lies behind the visible surface, and no deeper than the silhouette is wide.
-    half_width = 0.5 * max(ew, eh) * float(np.median(pts[:, 2])) / K[0, 0]
+    half_width = 0.5 * max(ew, eh) * _median(np.ascontiguousarray(pts[:, 2])) / K[0, 0]
     if not (np.isfinite(t0) and 0.0 <= c <= 3.0 * half_width
             and float(along.min()) <= t0 <= float(along.max()) + 3.0 * half_width):
         return None

@@ -83,6 +83,19 @@ def gripper_pixel(mask: np.ndarray) -> np.ndarray | None:
     return np.array([cols.mean(), rows.mean()], dtype=np.float64)
 
 
+def _gripper_pixel_of_ids(seg: np.ndarray, ids: list[int]) -> np.ndarray | None:
+    """``gripper_pixel(np.isin(seg, ids))`` without a full-image mask (the same pixels, in the same order)."""
+    from annotator.perception.detectors import id_pixels
+
+    groups = list(id_pixels(seg, ids).values())
+    if not groups:
+        return None
+    pix = groups[0] if len(groups) == 1 else np.sort(np.concatenate(groups))
+    w = seg.shape[1]
+    rows = pix // w
+    return np.array([(pix - rows * w).mean(), rows.mean()], dtype=np.float64)
+
+
 def calibration_check(inp: Any, cfg: PipelineConfig, detections: list[list[dict[str, Any]]] | None = None,
                       max_frames: int = 0) -> CalibrationReport:
     """The check over an episode's frames (``inp``: ``perception.inputs.GraphInputs``)."""
@@ -127,7 +140,7 @@ def calibration_check(inp: Any, cfg: PipelineConfig, detections: list[list[dict[
                 if seg is None:
                     seg = imgs.segmentation()
                     h, w = seg.shape
-                seen = gripper_pixel(np.isin(seg, sim_ids[ee]))
+                seen = _gripper_pixel_of_ids(seg, sim_ids[ee])
             elif detections is not None:
                 seen = _detected_gripper(detections[f], ee, uv)
             if seen is None:

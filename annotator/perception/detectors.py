@@ -34,6 +34,23 @@ class Detection:
     score: float
     bbox: tuple[float, float, float, float]  # x1, y1, x2, y2, pixel edges
     mask: np.ndarray | None = field(default=None, compare=False, repr=False)  # (H, W) bool, or None
+    # The mask as flat (row-major) pixel indices in ascending order: what the sim detector gives (no
+    # full-image array per object). A detection has a mask, pixels or neither (box only).
+    pixels: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    def pixel_index(self) -> np.ndarray | None:
+        """The mask's flat pixel indices (ascending), or None for a box-only detection."""
+        if self.pixels is not None:
+            return self.pixels
+        return np.flatnonzero(self.mask) if self.mask is not None else None
+
+    def mask_image(self, width: int, height: int) -> np.ndarray | None:
+        """The mask as an (H, W) bool array, or None for a box-only detection."""
+        if self.mask is not None or self.pixels is None:
+            return self.mask
+        m = np.zeros(height * width, dtype=bool)
+        m[self.pixels] = True
+        return m.reshape(height, width)
 
 
 @dataclass(frozen=True)
@@ -62,10 +79,33 @@ def box_of_mask(mask: np.ndarray) -> tuple[float, float, float, float]:
     return float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1)
 
 
-def _clip_box(b: Sequence[float], w: int, h: int) -> tuple[float, float, float, float]:
+def id_pixels(seg: np.ndarray, ids: Any) -> dict[int, np.ndarray]:
+    """``{id: flat pixel indices (ascending)}`` of the ``ids`` present in a segmentation image: one pass
+    over the image for the ids' range, then a split of the (few) object pixels."""
+    wanted = sorted({int(i) for i in ids})
+    if not wanted:
+        return {}
+    flat = seg.ravel()
+    lo, hi = wanted[0], wanted[-1]
+    cand = np.flatnonzero(flat == lo) if lo == hi else np.flatnonzero((flat >= lo) & (flat <= hi))
+    if cand.size == 0:
+        return {}
+    if lo == hi:
+        return {lo: cand}
+    vals = flat[cand]
+    out = {}
+    for i in wanted:
+        pix = cand[vals == i]
+        if pix.size:
+            out[i] = pix
+    return out
+
+
+def clip_box(b: Sequence[float], w: int, h: int) -> tuple[float, float, float, float]:
+    """A box ``[x1, y1, x2, y2]`` (pixel edges) clipped to the image ``[0, W] x [0, H]``."""
     x1, y1, x2, y2 = (float(v) for v in b)
-    x1, x2 = min(max(x1, 0.0), w), min(max(x2, 0.0), w)
-    y1, y2 = min(max(y1, 0.0), h), min(max(y2, 0.0), h)
+    x1, x2 = min(max(x1, 0.0), float(w)), min(max(x2, 0.0), float(w))
+    y1, y2 = min(max(y1, 0.0), float(h)), min(max(y2, 0.0), float(h))
     return x1, y1, x2, y2
 
 
@@ -98,6 +138,11 @@ class SimDetector:
         return n is not None and (n.box_jitter_px > 0 or n.miss_rate > 0 or n.false_positive_rate > 0
                                   or not getattr(n, "masks", True))
 
+    def _groups(self, seg: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """(id, flat pixel indices ascending) of every wanted id present, in output order."""
+        found = id_pixels(seg, self.ids)
+        return [(i, found[i]) for i in self.order if i in found]
+
     def detect(self, image: DetectorInput) -> list[Detection]:
         if image.segmentation is None:
             return []
@@ -106,34 +151,41 @@ class SimDetector:
         out: list[Detection] = []
         rng = self._rng(image.frame_index) if self._noisy() else None
         n = self.noise
-        for i in self.order:
-            mask = seg == i  # one pass per wanted id: cheaper than listing every id in the image
-            if not mask.any():
-                continue
-            box = box_of_mask(mask)
+        for i, pix in self._groups(seg):
+            rows = pix // w
+            cols = pix - rows * w
+            box = float(cols.min()), float(rows[0]), float(cols.max() + 1), float(rows[-1] + 1)
             score = 1.0
+            pixels: np.ndarray | None = pix
             if rng is not None and n is not None:
                 if rng.random() < n.miss_rate:
                     continue
                 if n.box_jitter_px > 0:
-                    box = _clip_box((np.asarray(box) + rng.normal(0.0, n.box_jitter_px, 4)).tolist(), w, h)
+                    box = clip_box((np.asarray(box) + rng.normal(0.0, n.box_jitter_px, 4)).tolist(), w, h)
                     if box[2] - box[0] < 1 or box[3] - box[1] < 1:
                         continue
                 score = float(rng.uniform(0.5, 1.0))
-                if getattr(n, "masks", True):
-                    clip = np.zeros_like(mask)
-                    clip[int(math.floor(box[1])):int(math.ceil(box[3])), int(math.floor(box[0])):int(math.ceil(box[2]))] = True
-                    mask = mask & clip
+                if getattr(n, "masks", True):  # the mask clipped to the (jittered) box
+                    inside = ((rows >= math.floor(box[1])) & (rows < math.ceil(box[3]))
+                              & (cols >= math.floor(box[0])) & (cols < math.ceil(box[2])))
+                    pixels = pix[inside]
                 else:
-                    mask = None  # type: ignore[assignment]
-            out.append(Detection(self.ids[i], score, box, mask))
+                    pixels = None
+            out.append(Detection(self.ids[i], score, box, None, pixels))
         if rng is not None and n is not None and n.false_positive_rate > 0:
+            lo, hi = _score_range(n)
             for _ in range(int(rng.poisson(n.false_positive_rate))):
                 bw, bh = rng.uniform(0.04, 0.15) * w, rng.uniform(0.04, 0.15) * h
                 x1, y1 = rng.uniform(0, w - bw), rng.uniform(0, h - bh)
                 label = self.classes[int(rng.integers(len(self.classes)))]
-                out.append(Detection(label, float(rng.uniform(0.3, 0.7)), (x1, y1, x1 + bw, y1 + bh), None))
+                out.append(Detection(label, float(rng.uniform(lo, hi)), (x1, y1, x1 + bw, y1 + bh), None))
         return out
+
+
+def _score_range(noise: Any) -> tuple[float, float]:
+    """The false boxes' score range of a noise model ([graph.noise] false_positive_scores)."""
+    lo, hi = getattr(noise, "false_positive_scores", (0.3, 0.7))
+    return float(lo), float(hi)
 
 
 # --------------------------------------------------------------------------------- precomputed
@@ -196,7 +248,7 @@ class PrecomputedDetector:
 
     def detect(self, image: DetectorInput) -> list[Detection]:
         dets = self.index.get((image.episode, image.camera, int(image.stamp_ns)), [])
-        return [Detection(d.label, d.score, _clip_box(d.bbox, image.width, image.height), None) for d in dets]
+        return [Detection(d.label, d.score, clip_box(d.bbox, image.width, image.height), None) for d in dets]
 
 
 # --------------------------------------------------------------------------------- yolo-world

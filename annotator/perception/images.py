@@ -78,13 +78,14 @@ def decode_depth(row: dict[str, Any], depth_scale: float, where: str = "depth") 
 
 
 def decode_ids(row: dict[str, Any], where: str = "segmentation") -> np.ndarray:
-    """An instance-segmentation row -> (H, W) int32 ids (0 = background)."""
+    """An instance-segmentation row -> (H, W) integer ids (0 = background): uint16 for the 16-bit raw
+    encodings (a read-only view of the payload when its rows are packed: ids are only compared), else int32."""
     import cv2
 
     enc = str(row["encoding"]).lower()
     data, w, h, step = row["data"], int(row["width"]), int(row["height"]), int(row["step"])
     if enc in ("16uc1", "mono16"):
-        return _raw(data, w, h, step, "<u2", 1, where, copy=False).astype(np.int32)
+        return _raw(data, w, h, step, "<u2", 1, where, copy=False).astype(np.uint16, copy=False)
     if enc in ("32sc1",):
         return _raw(data, w, h, step, "<i4", 1, where, copy=False).astype(np.int32)
     if enc == "mono8" or enc == "8uc1":

@@ -53,9 +53,14 @@ class RowReader:
         missing = [c for c in wanted if c not in self._cols]
         if missing:
             table = self.file.read_row_group(g, columns=missing)
-            self._cols.update({c: table.column(c).combine_chunks() for c in missing})
+            self._cols.update({c: _one_array(table.column(c)) for c in missing})
         k = i - int(self.starts[g])
         return {c: _binary_view(self._cols[c], k) if c == "data" else self._cols[c][k].as_py() for c in wanted}
+
+
+def _one_array(col: Any) -> Any:
+    """A chunked column as one Arrow array: its chunk when there is one (``combine_chunks`` copies it)."""
+    return col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
 
 
 def _binary_view(arr: Any, k: int) -> memoryview:
