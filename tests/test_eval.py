@@ -174,6 +174,9 @@ def test_online_graph_places_objects_at_the_simulators_truth() -> None:
         b = OnlineGraphBuilder(cfg, env.scene, 160, 120, "t")
         frame = env.render((), ("head",))
         g = b.build(env.state(), frame.depth_mm["head"], frame.segmentation["head"], 0)
+        # [graph] temporal = "causal": an object becomes a node at its second detection (one step late).
+        assert "object" not in g.node_types
+        g = b.build(env.state(), frame.depth_mm["head"], frame.segmentation["head"], 1)
         assert g.node_pos.shape == (len(g.node_types), 3) and g.edges.shape[1] == 2
         truth = env.object_positions()
         objs = [i for i, t in enumerate(g.node_types) if t == "object" and g.node_labels[i] in truth]
