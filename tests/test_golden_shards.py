@@ -41,9 +41,10 @@ SAMPLE_DIGESTS = {
     "data/shard-00000.parquet": "36621187d5d9a2b09cef6b42a162f7296cc3581a9245076df25c4e37b6b95eb8",
     "meta/episodes.jsonl": "fd79ebcf646488e987e03689548a60b4d2594fd8c2d3ff50b05976ca9a8f4d22",
     "meta/episodes_stats.jsonl": "57249aefa9e18a05dbd64fd0b10aa07a45ecb2690e8616bfaf53fe95960a2975",
-    # Re-recorded when #14's keys were added: info.json's copy of the pipeline gained depth_info,
-    # depth_frame, plane_shape, support_z_m and grippers (their defaults); every other file is pre-#12's.
-    "meta/info.json": "a600c31335c15ebdf667b2f7e4cf3ce33b2b51c42df81e20b28e20d5025cfe20",
+    # Re-recorded when #14's keys were added (info.json's copy of the pipeline gained depth_info,
+    # depth_frame, plane_shape, support_z_m and grippers) and for issue 16 (the graph's temporal fusion,
+    # the [graph] min_scores/nms_iou/temporal keys): see the module docstring.
+    "meta/info.json": "9a0288e3de186ee2607afcae9ec3e5d190d5d7b0e114102c8e0c0766ee54e672",
     "meta/split.json": "1c2f6942d2dd495dea63d8fb203e56ecf8a83224806035f85a48c250db7d47aa",
     "meta/stats.json": "3c558179da6cbb39dcc3469e3c798bf12d4c0a99ebeb1ac3e47af3f0aeaba6e8",
 }
