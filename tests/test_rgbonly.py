@@ -86,7 +86,8 @@ def test_plane_mode_runs_to_valid_shards_close_to_the_truth(tmp_path: Path, sim_
     assert moving["median_mm"] < 15.0 and moving["p95_mm"] < 40.0, moving
     g = artifacts.read_graph(w.require(episode, "graph") / artifacts.GRAPH_FILE)
     methods = {d["method"] for f in g.column("detections").to_pylist() for d in f}
-    assert methods == {"plane", "grasp"}
+    # [graph] temporal = "causal" (default): resting objects fused over frames, missed ones carried forward.
+    assert {"plane", "grasp"} <= methods <= {"plane", "grasp", "fused", "predicted"}, methods
     # The CoT sees the objects (it said "I see no objects" before) and finds the spicy river food.
     import pyarrow.parquet as pq
 
