@@ -8,7 +8,7 @@ through these readers, so a file name or a schema check exists once.
 <episode>/ingest/streams/<stream>.parquet   stream_path(work, episode, stream)
 <episode>/ingest/camera_info.json           CAMERA_INFO_FILE
 <episode>/ingest/tf_static.json             TF_STATIC_FILE
-<episode>/ingest/metadata.json              METADATA_FILE
+<episode>/ingest/metadata.json              METADATA_FILE (LOG_PAYLOADS_KEY, SOURCE_FINGERPRINT_KEY)
 <episode>/align/frames.parquet              FRAMES_FILE (schema align_frames; META_ALIGN), read_frames
 <episode>/align/report.json                 REPORT_FILE
 <episode>/graph/graph.parquet               GRAPH_FILE (schema graph; META_GRAPH), graph_schema, read_graph
@@ -29,7 +29,10 @@ from annotator.errors import SchemaError
 from annotator.workdir import Workdir, read_json
 
 if TYPE_CHECKING:
+    import numpy as np
     import pyarrow as pa
+
+    from annotator.sources.payloads import LogPayloads
 
 # ingest
 STREAMS_DIR = "streams"
@@ -38,6 +41,10 @@ CAMERA_INFO_FILE = "camera_info.json"
 DEPTH_INFO_SUFFIX = "depth"
 TF_STATIC_FILE = "tf_static.json"
 METADATA_FILE = "metadata.json"
+# metadata.json: the image streams whose tables index the log (payloads read from it), and the log's
+# fingerprint at ingest (sources.fingerprint.log_fingerprint)
+LOG_PAYLOADS_KEY = "log_payloads"
+SOURCE_FINGERPRINT_KEY = "source_fingerprint"
 # align
 FRAMES_FILE = "frames.parquet"
 REPORT_FILE = "report.json"
@@ -108,3 +115,50 @@ def graph_schema(meta: dict[str, Any]) -> pa.Schema:
 def read_graph(path: Path) -> pa.Table:
     """Read a ``graph/graph.parquet`` and check its schema name, version and columns."""
     return _read_checked(path, "graph", "graph")
+
+
+# ----------------------------------------------------------------------------- payloads in the log
+
+
+def log_payload_streams(ingest_dir: Path) -> set[str]:
+    """The image streams of an episode whose tables index the log (their payloads are read from it)."""
+    md = read_optional_json(ingest_dir / METADATA_FILE, {})
+    return set(md.get(LOG_PAYLOADS_KEY) or ())
+
+
+def stream_topic(cfg: Any, stream: str) -> str:
+    """The (normalised) log topic of image stream ``<camera>.<kind>``."""
+    from annotator.sources import normalize_topic
+
+    camera, _, kind = stream.rpartition(".")
+    return normalize_topic(getattr(cfg.cameras[camera], kind))
+
+
+def open_log_payloads(ingest_dir: Path, cfg: Any, wanted: dict[str, np.ndarray]) -> LogPayloads:
+    """``LogPayloads`` of the episode whose ingest output is ``ingest_dir``, for the rows ``wanted`` of its
+    image streams (the log and its fingerprint from ``metadata.json``; checked here)."""
+    from annotator.errors import WorkdirError
+    from annotator.sources.payloads import LogPayloads, StreamIndex
+
+    md_path = ingest_dir / METADATA_FILE
+    md = read_optional_json(md_path, {})
+    if not md.get("source_log"):
+        raise WorkdirError(f"{md_path}: no source_log; rerun 'annotate ingest --force'")
+    indexes = [
+        StreamIndex.read(ingest_dir / STREAMS_DIR / f"{s}.parquet", s, stream_topic(cfg, s)) for s in wanted
+    ]
+    return LogPayloads(Path(md["source_log"]), indexes, wanted, md.get(SOURCE_FINGERPRINT_KEY))
+
+
+def payload_values(ingest_dir: Path, cfg: Any, stream: str, data: Any, rows: np.ndarray) -> list[Any]:
+    """The payloads (bytes) of ``rows`` of an image stream: ``data`` (the table's column taken at ``rows``)
+    where the table keeps them, read from the log where it is an index of it."""
+    import numpy as np
+
+    values = data.to_pylist()
+    missing = [i for i, v in enumerate(values) if v is None and rows[i] >= 0]
+    if missing:
+        with open_log_payloads(ingest_dir, cfg, {stream: np.asarray(rows)[missing]}) as lp:
+            for i in missing:
+                values[i] = lp.get(stream, int(rows[i])).tobytes()
+    return values

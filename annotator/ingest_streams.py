@@ -2,13 +2,13 @@
 ``ingest_poses`` tables, written in row groups as they fill (``StreamWriter``).
 
 Payloads stay exactly as logged, never decoded; JPEG/PNG width and height are read from the header
-bytes. Raw payload columns (depth, segmentation) are LZ4 without dictionary or statistics, the rest
+bytes (``sources.payloads.image_payload``). An image stream not ``stored`` (``stages.ingest.stored_payload``)
+is an index of the log: its ``data`` is null, ``size`` and ``(log_time_ns, log_seq)`` locate the message. Raw payload columns (depth, segmentation) are LZ4 without dictionary or statistics, the rest
 zstd. The stage itself (which topics, side files, markers) is ``stages/ingest.py``.
 """
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +16,16 @@ from typing import Any
 import numpy as np
 
 from annotator.errors import TopicError
+from annotator.sources.payloads import (
+    binary_array,
+    compressed_encoding,
+    image_payload,
+    jpeg_size,
+    png_size,
+    stamp_ns,
+)
+
+__all__ = ["StreamPlan", "StreamWriter", "compressed_encoding", "jpeg_size", "msg_field", "png_size"]
 
 # Rows per row group: images, and joint or pose rows.
 IMAGE_BATCH = 64
@@ -33,6 +43,9 @@ class StreamPlan:
     kind: str  # image | joints | poses
     accepted: tuple[str, ...]
     key: str  # the config key that names the topic, e.g. "[cameras.head] rgb"
+    # An image stream whose payload is kept in its table (stages.ingest.stored_payload); else the table is
+    # an index of the log's messages, their payloads read from it by the shard stage.
+    stored: bool = True
 
 
 def msg_field(msg: Any, name: str) -> Any:
@@ -41,70 +54,6 @@ def msg_field(msg: Any, name: str) -> Any:
         return getattr(msg, name)
     except AttributeError:
         return getattr(msg, name.upper())
-
-
-def _stamp_ns(header: Any) -> int:
-    t = header.stamp
-    return int(t.sec) * 1_000_000_000 + int(getattr(t, "nanosec", getattr(t, "nsec", 0)))
-
-
-def _bytes(data: Any) -> bytes:
-    if isinstance(data, np.ndarray):
-        return data.tobytes()
-    if isinstance(data, bytes | bytearray | memoryview):
-        return bytes(data)
-    return bytes(np.asarray(data, dtype=np.uint8))  # mcap_ros2 may give a list of ints
-
-
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's SOF marker, without decoding; None if not a JPEG."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        return None
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            i += 1
-            continue
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # standalone markers
-            i += 2
-            continue
-        if marker == 0xD9:
-            return None
-        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            if i + 9 > n:
-                return None
-            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return int(width), int(height)
-        i += 2 + length
-    return None
-
-
-def png_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR chunk; None if not a PNG."""
-    if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
-        return None
-    width, height = struct.unpack(">II", data[16:24])
-    return int(width), int(height)
-
-
-def compressed_encoding(fmt: str, data: bytes) -> tuple[str, int, int] | None:
-    """(encoding, width, height) of a CompressedImage payload: jpeg | png | compresseddepth."""
-    size = jpeg_size(data)
-    if size is not None:
-        return "jpeg", *size
-    size = png_size(data)
-    if size is not None:
-        return "png", *size
-    if "compresseddepth" in fmt.lower().replace(" ", ""):  # image_transport: 12-byte header + PNG
-        size = png_size(data[12:])
-        if size is not None:
-            return "compresseddepth", *size
-    return None
 
 
 class StreamWriter:
@@ -121,10 +70,15 @@ class StreamWriter:
         self.rows = 0
         self.bytes = 0
         self._writer: Any = None
+        self._last = (-1, 0)  # (log time, messages at it) of the latest message
 
     def add(self, log: Path, log_time_ns: int, msg: Any) -> None:
         row = getattr(self, f"_row_{self.plan.kind}")(log, msg)
         row["log_time_ns"] = int(log_time_ns)
+        if self.plan.kind == "image":  # the position in the log: (log time, place among messages at it)
+            last, n = self._last
+            self._last = (int(log_time_ns), n + 1 if log_time_ns == last else 0)
+            row["log_seq"] = self._last[1]
         for k, v in row.items():
             self.cols[k].append(v)
         self.rows += 1
@@ -132,39 +86,17 @@ class StreamWriter:
             self.flush()
 
     def _row_image(self, log: Path, msg: Any) -> dict[str, Any]:
-        raw = msg.data
-        where = f"{log}: topic {self.plan.topic}"
-        # A raw Image's pixels stay a (read-only: its buffer cannot be reused) numpy view until the flush
-        # copies them once into the Arrow column.
-        data: Any = (raw if isinstance(raw, np.ndarray) and raw.dtype == np.uint8 and raw.ndim == 1
-                     and not raw.flags.writeable and msg.__msgtype__ != "sensor_msgs/msg/CompressedImage"
-                     else _bytes(raw))
-        if msg.__msgtype__ == "sensor_msgs/msg/CompressedImage":
-            got = compressed_encoding(str(msg.format), data)
-            if got is None:
-                raise TopicError(
-                    f"{where}: a CompressedImage (format '{msg.format}') is neither JPEG nor PNG; "
-                    "only JPEG/PNG images can be ingested"
-                )
-            encoding, width, height = got
-            step = 0
-        else:
-            encoding, width, height, step = str(msg.encoding), int(msg.width), int(msg.height), int(msg.step)
-            need = height * step
-            if len(data) < need:
-                raise TopicError(
-                    f"{where}: an Image has {len(data)} data bytes, less than height*step = {need}; the log is corrupt"
-                )
-            data = data[:need]
+        encoding, width, height, step, data = image_payload(msg, f"{log}: topic {self.plan.topic}")
         self.bytes += len(data)
         return {
-            "stamp_ns": _stamp_ns(msg.header),
+            "stamp_ns": stamp_ns(msg.header),
             "frame_id": str(msg.header.frame_id),
             "encoding": encoding,
             "width": width,
             "height": height,
             "step": step,
-            "data": data,
+            "size": len(data),
+            "data": data if self.plan.stored else None,
         }
 
     def _row_joints(self, log: Path, msg: Any) -> dict[str, Any]:
@@ -177,7 +109,7 @@ class StreamWriter:
                 f"{log}: topic {self.plan.topic}: a JointState has {len(names)} names but {len(pos)} positions"
             )
         return {
-            "stamp_ns": _stamp_ns(msg.header),
+            "stamp_ns": stamp_ns(msg.header),
             "frame_id": str(msg.header.frame_id),
             "name": names,
             "position": pos,
@@ -192,7 +124,7 @@ class StreamWriter:
             dtype=np.float64,
         )
         return {
-            "stamp_ns": _stamp_ns(msg.header),
+            "stamp_ns": stamp_ns(msg.header),
             "frame_id": str(msg.header.frame_id),
             "position": pos.reshape(-1, 3),
             "orientation_xyzw": quat.reshape(-1, 4),
@@ -204,8 +136,8 @@ class StreamWriter:
         out = []
         for f in self.schema:
             values = self.cols[f.name]
-            if f.name == "data" and any(isinstance(v, np.ndarray) for v in values):
-                out.append(_binary_array(values, f.type))
+            if f.name == "data" and any(v is None or isinstance(v, np.ndarray) for v in values):
+                out.append(binary_array(values, f.type))
             elif (
                 f.name in ("position", "velocity", "effort", "orientation_xyzw")
                 and values
@@ -246,20 +178,6 @@ class StreamWriter:
     def close(self) -> None:
         self.flush()
         self._writer.close()
-
-
-def _binary_array(values: list[Any], typ: Any) -> Any:
-    """A binary Arrow array of byte strings / uint8 arrays, copied once (what ``pa.array`` makes of the bytes)."""
-    import pyarrow as pa
-
-    parts = [np.frombuffer(v, dtype=np.uint8) if not isinstance(v, np.ndarray) else v.reshape(-1) for v in values]
-    lengths = np.fromiter((len(v) for v in parts), dtype=np.int64, count=len(parts))
-    if not pa.types.is_binary(typ) or int(lengths.sum()) >= 2**31 - 1:  # int32 offsets: let Arrow decide
-        return pa.array([v.tobytes() if isinstance(v, np.ndarray) else v for v in values], type=typ)
-    offsets = np.zeros(len(parts) + 1, dtype=np.int32)
-    np.cumsum(lengths, out=offsets[1:])
-    flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.uint8)
-    return pa.Array.from_buffers(typ, len(parts), [None, pa.py_buffer(offsets), pa.py_buffer(flat)])
 
 
 def _list_array(values: list[np.ndarray], typ: Any) -> Any:

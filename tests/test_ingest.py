@@ -18,6 +18,7 @@ from annotator.errors import GeometryError, LogError, TopicError
 from annotator.geometry import quat_xyzw_to_matrix
 from annotator.ingest_streams import compressed_encoding, jpeg_size, png_size
 from annotator.sim.writers import open_log_writer
+from annotator.sources.payloads import LogPayloads, StreamIndex
 from annotator.stages.ingest import ingest_logs
 from annotator.workdir import Workdir
 
@@ -243,7 +244,14 @@ def test_streams_match_the_ground_truth(
     ]
     rgb = pq.read_table(ing / "streams" / "head.rgb.parquet")
     assert rgb.schema.metadata[b"graphcot.schema_name"] == b"ingest_image"
-    assert rgb.column("data").to_pylist() == truth.jpegs  # bytes exactly as logged
+    # an index of the log (not the [graph] camera's depth or segmentation): the bytes exactly as logged,
+    # read back from the log by their position
+    assert rgb.column("data").null_count == rgb.num_rows
+    assert rgb.column("size").to_pylist() == [len(j) for j in truth.jpegs]
+    assert rgb.column("log_seq").to_pylist() == [0] * rgb.num_rows
+    index = StreamIndex.read(ing / "streams" / "head.rgb.parquet", "head.rgb", "/head/color/image_raw/compressed")
+    with LogPayloads(_paths["mcap"], [index]) as lp:
+        assert [lp.get("head.rgb", r).tobytes() for r in range(rgb.num_rows)] == truth.jpegs
     assert rgb.column("stamp_ns").to_pylist() == truth.rgb_stamps
     assert rgb.column("log_time_ns").to_pylist() == truth.rgb_log
     assert set(rgb.column("encoding").to_pylist()) == {"jpeg"}
@@ -256,9 +264,9 @@ def test_streams_match_the_ground_truth(
         np.testing.assert_array_equal(np.frombuffer(raw, "<u2").reshape(H, W), want)
     wrist = pq.read_table(ing / "streams" / "wrist.rgb.parquet")
     assert wrist.column("encoding").to_pylist()[0] == "rgb8"
-    np.testing.assert_array_equal(
-        np.frombuffer(wrist.column("data")[3].as_py(), np.uint8).reshape(H, W, 3), truth.wrist[3]
-    )
+    with LogPayloads(_paths["mcap"], [StreamIndex.read(ing / "streams" / "wrist.rgb.parquet", "wrist.rgb",
+                                                       "/wrist/image_raw")]) as lp:
+        np.testing.assert_array_equal(lp.get("wrist.rgb", 3).reshape(H, W, 3), truth.wrist[3])
     js = pq.read_table(ing / "streams" / "joint_state.parquet")
     assert js.num_rows == 60 and js.schema.metadata[b"graphcot.schema_name"] == b"ingest_joints"
     assert js.column("name")[0].as_py() == JOINTS  # the log's order, not the config's

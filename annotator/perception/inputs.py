@@ -29,9 +29,11 @@ class RowReader:
 
     COLUMNS = ["stamp_ns", "encoding", "width", "height", "step", "data"]
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, log_payload: Callable[[int], Any] | None = None) -> None:
         import pyarrow.parquet as pq
 
+        # where the table is an index of the log (ingest.stored_payload): row -> its payload from the log
+        self._log_payload = log_payload
         if not path.is_file():
             raise WorkdirError(f"{path}: missing; rerun 'annotate ingest' with this pipeline")
         self.path = path
@@ -55,7 +57,12 @@ class RowReader:
             table = self.file.read_row_group(g, columns=missing)
             self._cols.update({c: table.column(c).combine_chunks() for c in missing})
         k = i - int(self.starts[g])
-        return {c: _binary_view(self._cols[c], k) if c == "data" else self._cols[c][k].as_py() for c in wanted}
+        out = {c: _binary_view(self._cols[c], k) if c == "data" else self._cols[c][k].as_py() for c in wanted}
+        if "data" in out and not self._cols["data"][k].is_valid:
+            if self._log_payload is None:
+                raise WorkdirError(f"{self.path}: row {i} has no payload; rerun 'annotate ingest --force'")
+            out["data"] = memoryview(self._log_payload(i))
+        return out
 
 
 def _binary_view(arr: Any, k: int) -> memoryview:
@@ -101,8 +108,20 @@ class GraphInputs:
         col = self.frames.column(name)
         return np.asarray(col.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
 
-    def reader(self, camera: str, kind: str) -> RowReader:
-        return RowReader(self.ingest_dir / artifacts.STREAMS_DIR / f"{camera}.{kind}.parquet")
+    def reader(self, camera: str, kind: str, cfg: PipelineConfig | None = None) -> RowReader:
+        """Rows of stream ``<camera>.<kind>``; with ``cfg``, the payloads its table does not keep are read
+        from the log (in frame order: one pass over it), opened when the first one is asked for."""
+        stream = f"{camera}.{kind}"
+        opened: list[Any] = []
+
+        def from_log(i: int) -> Any:
+            if not opened:
+                assert cfg is not None
+                opened.append(artifacts.open_log_payloads(self.ingest_dir, cfg, {stream: self.rows(camera, kind)}))
+            return opened[0].get(stream, i)
+
+        path = self.ingest_dir / artifacts.STREAMS_DIR / f"{stream}.parquet"
+        return RowReader(path, from_log if cfg is not None else None)
 
 
 def _intrinsics(cfg: PipelineConfig, infos: dict[str, Any], cam: str, where: Path) -> tuple[np.ndarray, tuple[int, int]]:
@@ -254,7 +273,7 @@ def frame_images(inp: GraphInputs, cfg: PipelineConfig, camera: str) -> Callable
 
     def reader(kind: str) -> RowReader:
         if kind not in readers:
-            readers[kind] = inp.reader(camera, kind)
+            readers[kind] = inp.reader(camera, kind, cfg)
         return readers[kind]
 
     reg = inp.registration.get(camera)

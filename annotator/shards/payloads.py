@@ -1,4 +1,5 @@
-"""Image and depth payloads of the shards, read from the ingest stream tables a row group at a time.
+"""Image and depth payloads of the shards, read a row group at a time from the ingest stream tables, or
+from the log where a table is an index of it (``with_log_payloads``).
 
 Colour passes through as logged (JPEG/PNG; raw images are JPEG-encoded); depth becomes uint16
 millimetres (``depth_to_mm``) or stays the source's 16-bit PNG.
@@ -89,7 +90,7 @@ def strip_png_header(data: bytes) -> bytes:
 
 
 
-def _rows(frames: pa.Table, column: str, sl: np.ndarray) -> np.ndarray:
+def paired_rows(frames: pa.Table, column: str, sl: np.ndarray) -> np.ndarray:
     """Ingest rows of the frames ``sl`` for ``<stream>.row``; -1 where align paired nothing (or flagged
     the pairing invalid): such an image is null in the shard, never a far frame."""
     if column not in frames.schema.names:
@@ -105,9 +106,22 @@ def _rows(frames: pa.Table, column: str, sl: np.ndarray) -> np.ndarray:
     return rows
 
 
-def image_payloads(fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan) -> pa.Array:
-    rows = _rows(frames, column, sl)
-    t = fetcher.take(rows)
+def with_log_payloads(t: pa.Table, rows: np.ndarray, stream: str, payloads: Any) -> pa.Table:
+    """``t`` (rows ``rows`` of ``stream``'s table) with its ``data`` read from the log when the table is an
+    index of it (``payloads``: a ``sources.payloads.LogPayloads`` of the episode, or None)."""
+    if payloads is None or stream not in payloads.indexes:
+        return t
+    from annotator.sources.payloads import binary_array
+
+    values = [None if r < 0 else payloads.get(stream, int(r)) for r in rows.tolist()]
+    return t.set_column(t.schema.get_field_index("data"), "data", binary_array(values, pa.binary()))
+
+
+def image_payloads(
+    fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan, payloads: Any = None
+) -> pa.Array:
+    rows = paired_rows(frames, column, sl)
+    t = with_log_payloads(fetcher.take(rows), rows, cam.rgb_stream, payloads)
     encs = set(v.lower() for v in t.column("encoding").drop_null().to_pylist())
     if encs <= set(PASSTHROUGH_RGB):
         return t.column("data").combine_chunks()
@@ -166,9 +180,11 @@ def _depth_is_mm_already(t: pa.Table, cam: CameraPlan) -> bool:
     return all(bool(pc.all(c.fill_null(True)).as_py()) for c in checks)
 
 
-def depth_payloads(fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan) -> pa.Array:
-    rows = _rows(frames, column, sl)
-    t = fetcher.take(rows)
+def depth_payloads(
+    fetcher: RowFetcher, frames: pa.Table, column: str, sl: np.ndarray, cam: CameraPlan, payloads: Any = None
+) -> pa.Array:
+    rows = paired_rows(frames, column, sl)
+    t = with_log_payloads(fetcher.take(rows), rows, cam.depth_stream, payloads)
     if _depth_is_mm_already(t, cam):
         return t.column("data").combine_chunks()
     out: list[bytes | None] = []

@@ -70,7 +70,7 @@ def plan_cameras(work: Workdir, cfg: PipelineConfig, episodes: list[str]) -> lis
                     enc = d["encoding"].lower()
                     if enc in RAW_DEPTH_ENCODINGS:
                         depth_key = (DEPTH_RAW, d["height"], d["width"])
-                    elif enc == "png" or PNG_MAGIC in d["data"][:64]:
+                    elif enc in ("png", "compresseddepth") or PNG_MAGIC in (d["data"] or b"")[:64]:
                         depth_key = (DEPTH_PNG, d["height"], d["width"])
                     else:
                         raise SchemaError(

@@ -16,7 +16,7 @@ from annotator.config import PipelineConfig
 from annotator.errors import SchemaError, WorkdirError
 from annotator.shards import columns as C
 from annotator.shards.columns import CameraPlan
-from annotator.shards.payloads import RowFetcher, depth_payloads, image_payloads
+from annotator.shards.payloads import RowFetcher, depth_payloads, image_payloads, paired_rows
 from annotator.shards.plan import EpisodeRecord, stream_path
 from annotator.shards.stats import WeightedValues
 from annotator.workdir import Workdir
@@ -154,6 +154,16 @@ def episode_tables(
     cot_rows = cot.take(c_take)
     t0 = int(stamp[0])
 
+    # The streams whose tables index the log: their paired payloads are read from it in one pass, in log
+    # order (the log checked against its ingest fingerprint first, before any row is written).
+    in_log = artifacts.log_payload_streams(work.stage_dir(ep, "ingest"))
+    in_log_rows = {
+        s: paired_rows(frames, f"{s}.row", positions)
+        for c in cameras
+        for s in (c.rgb_stream, c.depth_stream)
+        if s and s in in_log
+    }
+    payloads = artifacts.open_log_payloads(work.stage_dir(ep, "ingest"), cfg, in_log_rows) if in_log_rows else None
     fetchers: dict[str, RowFetcher] = {}
     for c in cameras:
         fetch_cols = ["encoding", "width", "height", "step", "data"]
@@ -206,11 +216,14 @@ def episode_tables(
         cols[C.COT_JSON] = c_sl.column("json")
         poses = g.column("camera_poses").to_pylist() if "camera_poses" in g.schema.names else [None] * n
         for c in cameras:
-            cols[C.image_column(c.name)] = image_payloads(fetchers[c.rgb_stream], frames, f"{c.rgb_stream}.row", sl, c)
+            cols[C.image_column(c.name)] = image_payloads(
+                fetchers[c.rgb_stream], frames, f"{c.rgb_stream}.row", sl, c, payloads
+            )
             if c.depth_encoding:
                 f = fetchers.get(c.depth_stream)
                 cols[C.depth_column(c.name)] = (
-                    depth_payloads(f, frames, f"{c.depth_stream}.row", sl, c) if f else pa.nulls(n, pa.binary())
+                    depth_payloads(f, frames, f"{c.depth_stream}.row", sl, c, payloads)
+                    if f else pa.nulls(n, pa.binary())
                 )
             ext = []
             for p in poses:
@@ -218,6 +231,8 @@ def episode_tables(
                 ext.append([float(v) for v in m] if m is not None else None)
             cols[C.extrinsics_column(c.name)] = pa.array(ext, type=pa.list_(pa.float64(), 16))
         yield pa.table([cols[f.name] for f in schema], schema=schema)
+    if payloads is not None:
+        payloads.close()
 
 
 def _zero_unknown_positions(col: Any) -> Any:

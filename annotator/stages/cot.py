@@ -143,6 +143,18 @@ def _head_images(episode: str, cfg: PipelineConfig, work: Workdir, frames_path: 
         )
     rows = frames.column(col).to_pylist()[:n]
     table = pq.read_table(stream, columns=["encoding", "width", "height", "step", "data"])
+    if table.column("data").null_count:  # an index of the log: the keyframes' images from it
+        import numpy as np
+        import pyarrow as pa
+
+        from annotator.artifacts import payload_values
+
+        used = np.array(sorted({int(r) for r in rows if r is not None}), dtype=np.int64)
+        got = payload_values(stream.parent.parent, cfg, f"{cam}.rgb", table.column("data").take(pa.array(used)), used)
+        data = [None] * table.num_rows
+        for r, v in zip(used.tolist(), got, strict=True):
+            data[r] = v
+        table = table.set_column(table.schema.get_field_index("data"), "data", pa.array(data, pa.binary()))
     cache: dict[int, tuple[bytes, str]] = {}
     out: list[tuple[bytes, str] | None] = []
     prev: tuple[bytes, str] | None = None

@@ -6,13 +6,16 @@ episode's part of the log and writes ``W/episodes/<ep>/ingest/`` (docs/ARCHITECT
 folder"):
 
 - ``streams/<stream>.parquet``: ``<camera>.rgb|depth|segmentation`` (schema ``ingest_image``, payloads
-  exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes),
+  exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes; only the
+  payloads a later stage computes on are kept, ``stored_payload``: the others' tables index the log,
+  and the shard stage reads those payloads from it),
   ``<camera>.truth``, ``joint_state``, ``joint_command`` (``ingest_joints``), ``truth_object_poses``
   (``ingest_poses``). One row per message in log order, written in row groups as they fill (64 images,
   4096 joint or pose rows), so memory does not grow with the log's length.
 - ``camera_info.json``: the first CameraInfo of each camera (else ``[cameras.X] intrinsics``).
 - ``tf_static.json``: every transform of the tf_static topic (tf2_msgs/TFMessage or tf/tfMessage).
-- ``metadata.json``: the episode, the log, its topics, and the simulator's episode metadata.
+- ``metadata.json``: the episode, the log and its fingerprint (``sources.fingerprint``), its topics, the
+  streams whose payloads stay in the log, and the simulator's episode metadata.
 
 An episode whose completion marker matches the config (sections robot, cameras, streams, episodes) and
 the log (size + hash of its first and last MiB, and the episode's window) is skipped.
@@ -20,7 +23,6 @@ the log (size + hash of its first and last MiB, and the episode's window) is ski
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +36,7 @@ from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.ingest_streams import StreamPlan, StreamWriter, msg_field
+from annotator.sources.fingerprint import log_fingerprint, log_hash
 from annotator.workdir import Workdir, atomic_write_json
 
 STAGE = "ingest"
@@ -48,22 +51,13 @@ TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
 STRING_TYPES = ("std_msgs/msg/String",)
 
 
-def log_hash(log: Path) -> str:
-    """Size and SHA-256 of the first and last MiB of every file of the log (a bag folder: sorted)."""
-    p = Path(log)
-    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-    h = hashlib.sha256()
-    for f in files:
-        size = f.stat().st_size
-        h.update(f"{f.relative_to(p) if p.is_dir() else f.name}:{size}\n".encode())
-        with open(f, "rb") as fh:
-            h.update(fh.read(1 << 20))
-            if size > 2 << 20:
-                fh.seek(size - (1 << 20))
-                h.update(fh.read(1 << 20))
-            elif size > 1 << 20:
-                h.update(fh.read())
-    return h.hexdigest()[:16]
+def stored_payload(cfg: PipelineConfig, stream: str) -> bool:
+    """True when ingest keeps the payload of image stream ``stream`` (``<camera>.<kind>``) in its table:
+    what the graph stage computes on, the ``[graph]`` camera's depth and segmentation. The colour images
+    (and the other cameras' depth) are indexed, not copied: the shard stage reads them from the log
+    (``sources.payloads.LogPayloads``) and writes them once."""
+    camera, _, kind = stream.rpartition(".")
+    return camera == cfg.graph.camera and kind in ("depth", "segmentation")
 
 
 # ----------------------------------------------------------------------------- the plan of one log
@@ -82,13 +76,15 @@ def stream_plans(cfg: PipelineConfig) -> list[StreamPlan]:
         ):
             topic = getattr(cam, kind)
             if topic:
+                name = f"{cam_name}.{kind}"
                 plans.append(
                     StreamPlan(
-                        f"{cam_name}.{kind}",
+                        name,
                         normalize_topic(topic),
                         "image",
                         accepted,
                         f"[cameras.{cam_name}] {kind}",
+                        stored_payload(cfg, name),
                     )
                 )
         if cam.truth:
@@ -380,6 +376,9 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                     "log_metadata": records,
                     "trimmed_messages": dict(sorted(src.trimmed.items())),
                     "window_ns": list(window) if window else None,
+                    artifacts.SOURCE_FINGERPRINT_KEY: log_fingerprint(log),
+                    # the image streams whose tables index the log (their payloads are read from it)
+                    artifacts.LOG_PAYLOADS_KEY: sorted(p.name for p in plans if p.kind == "image" and not p.stored),
                 },
             )
         duration = (last_time - first_time) / 1e9 if first_time is not None else 0.0

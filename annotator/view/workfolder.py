@@ -55,9 +55,18 @@ def _col(table: pa.Table, name: str) -> list[Any]:
     return table.column(name).to_pylist() if name in table.schema.names else [None] * table.num_rows
 
 
-def _images(path: Path, rows: np.ndarray) -> tuple[tuple[bytes, ...], tuple[str, ...]]:
+def _payloads(path: Path, cfg: PipelineConfig, t: pa.Table, rows: np.ndarray) -> list[Any]:
+    """The ``data`` of the rows ``t`` (taken at ``rows``): read from the log where the table is an index."""
+    from annotator.artifacts import payload_values
+
+    if not t.column("data").null_count:
+        return t.column("data").to_pylist()
+    return payload_values(path.parent.parent, cfg, path.name[: -len(".parquet")], t.column("data"), rows)
+
+
+def _images(path: Path, rows: np.ndarray, cfg: PipelineConfig) -> tuple[tuple[bytes, ...], tuple[str, ...]]:
     t = _read(path, ["data", "encoding"]).take(pa.array(rows, type=pa.int64()))
-    data = tuple(t.column("data").to_pylist())
+    data = tuple(_payloads(path, cfg, t, rows))
     media = tuple(
         MEDIA_TYPES.get(str(e).split()[0].lower(), "image/jpeg") for e in t.column("encoding").to_pylist()
     )
@@ -307,7 +316,7 @@ def load_work_episode(work: Workdir, episode: str, cfg: PipelineConfig) -> Episo
             continue
         K, w, h = _camera_k(info, cam)
         have = np.nonzero(rgb_rows >= 0)[0]
-        images, media = _images(rgb_path, rgb_rows[have])
+        images, media = _images(rgb_path, rgb_rows[have], cfg)
         depth_frames: np.ndarray | None = None
         depth: tuple[np.ndarray, ...] = ()
         meter = 1.0 / ccfg.depth_scale
