@@ -10,7 +10,11 @@ row includes starting and stopping its local cluster). Where the time goes: the 
 of the 1-worker local run, summed over the episodes.
 
     .venv/bin/python benchmarks/bench_run.py [--episodes 3] [--seconds 6] [--resolution 640x480]
-        [--executors local:1,local:2,ray:1,ray:2 | --no-ray] [--logs DIR (reuse simulated logs)]
+        [--executors local:1,local:2,ray:1,ray:2 | --no-ray] [--logs DIR (reuse simulated logs)] [--no-parts]
+
+Also printed (unless --no-parts): ingest + shard alone, sequential in one process, for the payload path
+(colour and non-graph depth read from the log by the shard stage) and the copying path it replaced, both
+against the least work; the graph stage (another issue) is not in these two rows.
 """
 
 from __future__ import annotations
@@ -76,6 +80,44 @@ def least_work(logs: list[Path], out: Path, zstd_level: int, topics: set[str] | 
     return time.perf_counter() - t0
 
 
+def ingest_and_shard(logs: list[Path], tmp: Path, copying: bool) -> tuple[float, float]:
+    """(ingest seconds, shard seconds), sequential in this process: each log ingested (timed), its
+    align/graph/cot run (not timed), then one shard build over all the episodes (timed). ``copying``:
+    ingest stores every payload and the shard stage copies them (the path before issue #17); else
+    the colour and non-graph depth payloads stay in the log and the shard stage reads them from it."""
+    import contextlib
+    import io
+
+    from annotator.config import load_pipeline
+    from annotator.shards.builder import build_shards
+    from annotator.stages import ingest
+    from annotator.stages.runner import EPISODE_STAGES, run_stage
+    from annotator.workdir import Workdir
+
+    cfg = load_pipeline(PIPELINE)
+    root = tmp / f"part_{'copy' if copying else 'log'}"
+    shutil.rmtree(root, ignore_errors=True)
+    work = Workdir(root / "work")
+    stored = ingest.stored_payload
+    if copying:
+        ingest.stored_payload = lambda cfg, stream: True  # type: ignore[assignment]
+    t_ingest, episodes = 0.0, []
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            for log in logs:
+                t0 = time.perf_counter()
+                ((ep, _),) = list(ingest.ingest_logs([log], cfg, work))
+                t_ingest += time.perf_counter() - t0
+                for s in EPISODE_STAGES:
+                    run_stage(s, ep, cfg, work)
+                episodes.append(ep)
+    finally:
+        ingest.stored_payload = stored  # type: ignore[assignment]
+    t0 = time.perf_counter()
+    build_shards(work, cfg, episodes, root / "shards")
+    return t_ingest, time.perf_counter() - t0
+
+
 def timed_run(logs: list[Path], tmp: Path, executor: str, workers: int):  # type: ignore[no-untyped-def]
     from annotator.config import load_pipeline
     from annotator.driver import RunOptions, run_pipeline
@@ -103,6 +145,7 @@ def main() -> None:
     ap.add_argument("--executors", default="local:1,local:2,ray:1,ray:2")
     ap.add_argument("--no-ray", action="store_true", help="drop the ray rows of --executors")
     ap.add_argument("--logs", type=Path, default=None, help="a folder for the simulated logs (kept, reused)")
+    ap.add_argument("--no-parts", action="store_true", help="skip the ingest + shard measurement")
     args = ap.parse_args()
 
     from _common import simulate
@@ -122,6 +165,10 @@ def main() -> None:
         cfg = load_pipeline(PIPELINE)
         base_all = least_work(logs, tmp, cfg.shard.zstd_level)
         base = least_work(logs, tmp, cfg.shard.zstd_level, shard_topics(cfg))
+        parts = {} if args.no_parts else {
+            "payloads from the log": ingest_and_shard(logs, tmp, copying=False),
+            "copying path (before #17)": ingest_and_shard(logs, tmp, copying=True),
+        }
         rows, stage_secs = [], {}
         specs = [spec.split(":") for spec in args.executors.split(",")]
         if args.no_ray:
@@ -160,6 +207,11 @@ def main() -> None:
         )
         for ex, w, dt, epm, ratio, rt in rows:
             print(f"{ex:8s} {w:7d} {dt:8.2f} {epm:13.2f} {ratio:13.2f}x {rt:11.2f}x")
+        for name, (t_in, t_sh) in parts.items():
+            print(
+                f"ingest + shard only ({name}; sequential, one process, graph/align/cot not counted): "
+                f"ingest {t_in:.2f} s + shard {t_sh:.2f} s = {t_in + t_sh:.2f} s = {(t_in + t_sh) / base:.2f}x least work"
+            )
         if stage_secs:
             total = sum(stage_secs.values())
             print(
