@@ -30,6 +30,7 @@ import dataclasses
 import io
 import multiprocessing as mp
 import os
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -148,6 +149,27 @@ def _captured() -> Iterator[io.StringIO]:
         yield buf
 
 
+_WARM: list[threading.Thread] = []
+
+
+def warm_graph_imports() -> None:
+    """Import torch and pytorch-kinematics (the graph stage's ~2.5 s) on a background thread, once per
+    process: a worker pays it once, overlapped with its first episode's ingest and align; the driver and
+    the stages before the graph never wait for it."""
+    if _WARM:
+        return
+
+    def imports() -> None:
+        try:
+            import pytorch_kinematics  # noqa: F401
+            import torch  # noqa: F401
+        except Exception:  # noqa: BLE001 - the graph stage imports them again and reports the error
+            pass
+
+    _WARM.append(threading.Thread(target=imports, name="warm-imports", daemon=True))
+    _WARM[0].start()
+
+
 def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Path) -> EpisodeOutcome:
     """Ingest, align, graph and cot for one episode (a plan, or a whole log); the same function for
     every executor."""
@@ -158,6 +180,8 @@ def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Pa
     work = Workdir(Path(work_root))
     plan = _plan(unit)
     log, episode = plan.log, plan.episode
+    if work.done_record(episode, "graph") is None:  # the graph stage will run: its imports in the background
+        warm_graph_imports()
     stages: dict[str, str] = {}
     secs: dict[str, float] = {}
     stage = "ingest"

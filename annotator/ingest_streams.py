@@ -2,7 +2,7 @@
 ``ingest_poses`` tables, written in row groups as they fill (``StreamWriter``).
 
 Payloads stay exactly as logged, never decoded; JPEG/PNG width and height are read from the header
-bytes (``sources.payloads.image_payload``). An image stream not ``stored`` (``stages.ingest.stored_payload``)
+bytes (``sources.payloads.image_payload``). An image stream not ``stored`` (``stages.ingest.payload_policy``)
 is an index of the log: its ``data`` is null, ``size`` and ``(log_time_ns, log_seq)`` locate the message. Raw payload columns (depth, segmentation) are LZ4 without dictionary or statistics, the rest
 zstd. The stage itself (which topics, side files, markers) is ``stages/ingest.py``.
 """
@@ -43,9 +43,11 @@ class StreamPlan:
     kind: str  # image | joints | poses
     accepted: tuple[str, ...]
     key: str  # the config key that names the topic, e.g. "[cameras.head] rgb"
-    # An image stream whose payload is kept in its table (stages.ingest.stored_payload); else the table is
-    # an index of the log's messages, their payloads read from it by the shard stage.
+    # An image stream whose payload is kept in its table (stages.ingest.payload_policy); else the table is
+    # an index of the log's messages (every image table also carries each message's position and size).
     stored: bool = True
+    # An image stream whose payloads the shard stage reads from the log (by the index), not the table.
+    from_log: bool = False
 
 
 def msg_field(msg: Any, name: str) -> Any:

@@ -70,6 +70,9 @@ class Gripper:
             return (np.asarray(q, dtype=np.float64) - self.open) / (self.closed - self.open)
 
 
+_MODELS: dict[tuple[Any, ...], RobotModel] = {}
+
+
 class RobotModel:
     """A URDF as one batched float64 pytorch-kinematics chain, with joint vectors mapped by name."""
 
@@ -133,9 +136,26 @@ class RobotModel:
 
     @classmethod
     def from_config(cls, robot: Any) -> RobotModel:
-        """From a ``RobotConfig`` (``[robot]``)."""
-        return cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints,
-                   getattr(robot, "grippers", ()))
+        """From a ``RobotConfig`` (``[robot]``): one model per process for a URDF (path, size, mtime) and
+        the section's names, so a worker builds the chain once, not once per episode (the model is never
+        changed after it is built)."""
+        grippers = getattr(robot, "grippers", ())
+
+        def build() -> RobotModel:
+            return cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints, grippers)
+
+        try:
+            st = Path(robot.urdf).stat()
+        except OSError:  # the constructor says what is wrong
+            return build()
+        key = (str(Path(robot.urdf).resolve()), st.st_size, st.st_mtime_ns, robot.base_frame, tuple(robot.joints),
+               tuple(robot.end_effectors), tuple(robot.graph_joints), repr(grippers))
+        model = _MODELS.get(key)
+        if model is None:
+            model = build()
+            _MODELS.clear()  # one robot at a time: a worker serves one pipeline
+            _MODELS[key] = model
+        return model
 
     # ----------------------------------------------------------------------------- structure
     def _resolve(self, param: str, col: dict[str, int], depth: int) -> tuple[int, float, float]:

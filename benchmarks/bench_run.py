@@ -98,9 +98,9 @@ def ingest_and_shard(logs: list[Path], tmp: Path, copying: bool) -> tuple[float,
     root = tmp / f"part_{'copy' if copying else 'log'}"
     shutil.rmtree(root, ignore_errors=True)
     work = Workdir(root / "work")
-    stored = ingest.stored_payload
+    policy = ingest.payload_policy
     if copying:
-        ingest.stored_payload = lambda cfg, stream: True  # type: ignore[assignment]
+        ingest.payload_policy = lambda cfg, stream: (True, False)  # type: ignore[assignment]
     t_ingest, episodes = 0.0, []
     try:
         with contextlib.redirect_stdout(io.StringIO()):
@@ -112,7 +112,7 @@ def ingest_and_shard(logs: list[Path], tmp: Path, copying: bool) -> tuple[float,
                     run_stage(s, ep, cfg, work)
                 episodes.append(ep)
     finally:
-        ingest.stored_payload = stored  # type: ignore[assignment]
+        ingest.payload_policy = policy  # type: ignore[assignment]
     t0 = time.perf_counter()
     build_shards(work, cfg, episodes, root / "shards")
     return t_ingest, time.perf_counter() - t0

@@ -94,6 +94,9 @@ def _jpeg(frame: int, cam: int, w: int, h: int) -> bytes:
 
 
 def _table(name: str, rows: dict[str, list[object]]) -> pa.Table:
+    if name == "ingest_image":  # payloads stored in the table; the index columns of ingest_image v2
+        sizes = [len(d) if isinstance(d, bytes) else 0 for d in rows["data"]]
+        rows = {"log_seq": [0] * len(sizes), "size": list(sizes), **rows}
     return pa.table(rows, schema=schemas.schema(name))
 
 

@@ -51,7 +51,7 @@ def _stage(log: Path, work_root: Path) -> tuple[Workdir, str]:
 def _shards(log: Path, root: Path, copying: bool, monkeypatch: pytest.MonkeyPatch) -> Path:
     with monkeypatch.context() as m:
         if copying:  # the copying path: ingest stores every payload, the shard stage copies them
-            m.setattr(ingest, "stored_payload", lambda cfg, stream: True)
+            m.setattr(ingest, "payload_policy", lambda cfg, stream: (True, False))
         work, episode = _stage(log, root / "work")
         streams = work.stage_dir(episode, "ingest") / "streams"
         rgb = pq.read_table(streams / "head.rgb.parquet", columns=["data", "size"])
@@ -89,7 +89,7 @@ def test_payloads_read_in_any_order_equal_the_stored_ones(
     """LogPayloads serves rows in log order from one pass, and rows asked for again or out of order alone."""
     log = sim_log(fmt="rosbag1")
     with monkeypatch.context() as m:
-        m.setattr(ingest, "stored_payload", lambda cfg, stream: True)
+        m.setattr(ingest, "payload_policy", lambda cfg, stream: (True, False))
         work, ep = _stage(log, tmp_path / "copy")
     table = pq.read_table(work.stage_dir(ep, "ingest") / "streams" / "head.rgb.parquet")
     ix = payloads.StreamIndex.read(work.stage_dir(ep, "ingest") / "streams" / "head.rgb.parquet", "head.rgb",

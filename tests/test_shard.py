@@ -227,6 +227,7 @@ def test_shard_simulated_episode(staged_work, tmp_path: Path) -> None:  # type: 
 
 
 def test_simulated_images_null_exactly_where_align_paired_nothing(staged_work, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from annotator.artifacts import open_log_payloads
     from annotator.workdir import Workdir
 
     work = Workdir(staged_work("cot"))
@@ -241,13 +242,10 @@ def test_simulated_images_null_exactly_where_align_paired_nothing(staged_work, t
         rows = frames.column(f"{cam}.rgb.row").to_pylist()
         unmatched = [rows[i] is None for i in kept]
         assert [v is None for v in t.column(f"observation.images.{cam}").to_pylist()] == unmatched
-        ingest = pq.read_table(
-            work.stage_dir(ep, "ingest") / "streams" / f"{cam}.rgb.parquet", columns=["data"]
-        )
         i = next(j for j, u in enumerate(unmatched) if not u)
-        assert (
-            t.column(f"observation.images.{cam}")[i].as_py() == ingest.column("data")[rows[kept[i]]].as_py()
-        )
+        with open_log_payloads(work.stage_dir(ep, "ingest"), cfg, {f"{cam}.rgb": np.array([rows[kept[i]]])}) as lp:
+            logged = lp.get(f"{cam}.rgb", rows[kept[i]]).tobytes()  # the colour stays in the log until the shards
+        assert t.column(f"observation.images.{cam}")[i].as_py() == logged
     assert not any(v is None for v in t.column(f"observation.images.{cfg.align.reference}").to_pylist())
 
 

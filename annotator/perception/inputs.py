@@ -32,7 +32,7 @@ class RowReader:
     def __init__(self, path: Path, log_payload: Callable[[int], Any] | None = None) -> None:
         import pyarrow.parquet as pq
 
-        # where the table is an index of the log (ingest.stored_payload): row -> its payload from the log
+        # where the table is an index of the log (ingest.payload_policy): row -> its payload from the log
         self._log_payload = log_payload
         if not path.is_file():
             raise WorkdirError(f"{path}: missing; rerun 'annotate ingest' with this pipeline")

@@ -114,7 +114,9 @@ def with_log_payloads(t: pa.Table, rows: np.ndarray, stream: str, payloads: Any)
     from annotator.sources.payloads import binary_array
 
     values = [None if r < 0 else payloads.get(stream, int(r)) for r in rows.tolist()]
-    return t.set_column(t.schema.get_field_index("data"), "data", binary_array(values, pa.binary()))
+    data = binary_array(values, pa.binary())
+    at = t.schema.get_field_index("data")
+    return t.append_column("data", data) if at < 0 else t.set_column(at, "data", data)
 
 
 def image_payloads(

@@ -165,13 +165,16 @@ def episode_tables(
     }
     payloads = artifacts.open_log_payloads(work.stage_dir(ep, "ingest"), cfg, in_log_rows) if in_log_rows else None
     fetchers: dict[str, RowFetcher] = {}
+
+    def cols_of(stream: str) -> list[str]:  # a payload read from the log is not read from the table
+        return ["encoding", "width", "height", "step"] + ([] if stream in in_log_rows else ["data"])
+
     for c in cameras:
-        fetch_cols = ["encoding", "width", "height", "step", "data"]
-        fetchers[c.rgb_stream] = RowFetcher(stream_path(work, ep, c.rgb_stream), fetch_cols)
+        fetchers[c.rgb_stream] = RowFetcher(stream_path(work, ep, c.rgb_stream), cols_of(c.rgb_stream))
         if c.depth_stream:
             dpath = stream_path(work, ep, c.depth_stream)
             if dpath.is_file():
-                fetchers[c.depth_stream] = RowFetcher(dpath, fetch_cols)
+                fetchers[c.depth_stream] = RowFetcher(dpath, cols_of(c.depth_stream))
 
     step = max(1, cfg.shard.row_group_rows)
     for lo in range(0, len(positions), step):

@@ -2,7 +2,7 @@
 the ingest stage wrote.
 
 Ingest keeps the payload (``data``) of only the image streams a later stage computes on
-(``ingest.stored_payload``: the ``[graph]`` camera's depth and segmentation); every other image stream's table
+(``ingest.payload_policy``: the ``[graph]`` camera's depth and segmentation); every other image stream's table
 is an *index*: one row per message with its stamps, encoding, size, and its position in the log,
 ``(log_time_ns, log_seq)`` (``log_seq``: its place among the stream's messages of that same log time,
 almost always 0), with ``data`` null. The shard stage (and the viewer, the graph stage's colour images,

@@ -7,15 +7,15 @@ folder"):
 
 - ``streams/<stream>.parquet``: ``<camera>.rgb|depth|segmentation`` (schema ``ingest_image``, payloads
   exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes; only the
-  payloads a later stage computes on are kept, ``stored_payload``: the others' tables index the log,
-  and the shard stage reads those payloads from it),
+  payloads a later stage computes on are kept, ``payload_policy``: the others' tables index the log;
+  the shard stage reads the colour and depth payloads from the log),
   ``<camera>.truth``, ``joint_state``, ``joint_command`` (``ingest_joints``), ``truth_object_poses``
   (``ingest_poses``). One row per message in log order, written in row groups as they fill (64 images,
   4096 joint or pose rows), so memory does not grow with the log's length.
 - ``camera_info.json``: the first CameraInfo of each camera (else ``[cameras.X] intrinsics``).
 - ``tf_static.json``: every transform of the tf_static topic (tf2_msgs/TFMessage or tf/tfMessage).
 - ``metadata.json``: the episode, the log and its fingerprint (``sources.fingerprint``), its topics, the
-  streams whose payloads stay in the log, and the simulator's episode metadata.
+  streams whose payloads the shard stage reads from the log, and the simulator's episode metadata.
 
 An episode whose completion marker matches the config (sections robot, cameras, streams, episodes) and
 the log (size + hash of its first and last MiB, and the episode's window) is skipped.
@@ -51,13 +51,14 @@ TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
 STRING_TYPES = ("std_msgs/msg/String",)
 
 
-def stored_payload(cfg: PipelineConfig, stream: str) -> bool:
-    """True when ingest keeps the payload of image stream ``stream`` (``<camera>.<kind>``) in its table:
-    what the graph stage computes on, the ``[graph]`` camera's depth and segmentation. The colour images
-    (and the other cameras' depth) are indexed, not copied: the shard stage reads them from the log
-    (``sources.payloads.LogPayloads``) and writes them once."""
+def payload_policy(cfg: PipelineConfig, stream: str) -> tuple[bool, bool]:
+    """``(stored, from_log)`` for image stream ``stream`` (``<camera>.<kind>``): whether ingest keeps its
+    payloads in its table (what the graph stage computes on: the ``[graph]`` camera's depth and
+    segmentation), and whether the shard stage reads them from the log (every colour and depth stream:
+    the log is read once more, in order, and each payload is written once, never copied through the
+    work folder). A stream not stored is an index of the log (``sources.payloads.LogPayloads``)."""
     camera, _, kind = stream.rpartition(".")
-    return camera == cfg.graph.camera and kind in ("depth", "segmentation")
+    return camera == cfg.graph.camera and kind in ("depth", "segmentation"), kind in ("rgb", "depth")
 
 
 # ----------------------------------------------------------------------------- the plan of one log
@@ -84,7 +85,7 @@ def stream_plans(cfg: PipelineConfig) -> list[StreamPlan]:
                         "image",
                         accepted,
                         f"[cameras.{cam_name}] {kind}",
-                        stored_payload(cfg, name),
+                        *payload_policy(cfg, name),
                     )
                 )
         if cam.truth:
@@ -377,8 +378,8 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                     "trimmed_messages": dict(sorted(src.trimmed.items())),
                     "window_ns": list(window) if window else None,
                     artifacts.SOURCE_FINGERPRINT_KEY: log_fingerprint(log),
-                    # the image streams whose tables index the log (their payloads are read from it)
-                    artifacts.LOG_PAYLOADS_KEY: sorted(p.name for p in plans if p.kind == "image" and not p.stored),
+                    # the image streams whose payloads the shard stage reads from the log
+                    artifacts.LOG_PAYLOADS_KEY: sorted(p.name for p in plans if p.kind == "image" and p.from_log),
                 },
             )
         duration = (last_time - first_time) / 1e9 if first_time is not None else 0.0
