@@ -53,6 +53,8 @@ def write_images(path: Path, header: np.ndarray, log: np.ndarray, frame_ids: lis
             "width": pa.array([4] * n, pa.int32()),
             "height": pa.array([3] * n, pa.int32()),
             "step": pa.array([0] * n, pa.int32()),
+            "log_seq": pa.array([0] * n, pa.int32()),
+            "size": pa.array([2] * n, pa.int64()),
             "data": pa.array([b"\xff\xd8"] * n, pa.binary()),
         },
         schema=schema("ingest_image"),

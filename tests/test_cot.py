@@ -167,6 +167,7 @@ def make_episode(root: Path, scripts: tuple[Script, ...], present: tuple[str, ..
     rgb = {"stamp_ns": stamps.tolist(), "log_time_ns": stamps.tolist(), "frame_id": ["head"] * n,
            "encoding": ["jpeg"] * n, "width": [32] * n, "height": [24] * n, "step": [0] * n,
            "data": [_jpeg(t) for t in range(n)]}
+    rgb["log_seq"], rgb["size"] = [0] * n, [len(d) for d in rgb["data"]]
     pq.write_table(pa.table(rgb, schema=schemas.schema("ingest_image")), ing / "streams" / "head.rgb.parquet")
     work.mark_done(episode, "ingest", "test", "test", {})
 

@@ -616,7 +616,8 @@ def test_work_folder_depth_follows_depth_scale_and_rejects_8bit_png(tmp_path: Pa
     assert ok16 and ok8
     payloads = [("16UC1", units.tobytes(), 32), ("png", png16.tobytes(), 0), ("png", png8.tobytes(), 0)]
     rows = [{"stamp_ns": i, "log_time_ns": i, "frame_id": "cam", "encoding": enc, "width": 16, "height": 12,
-             "step": step, "data": data} for i, (enc, data, step) in enumerate(payloads)]
+             "step": step, "log_seq": 0, "size": len(data), "data": data}
+            for i, (enc, data, step) in enumerate(payloads)]
     path = tmp_path / "cam.depth.parquet"
     pq.write_table(pa.Table.from_pylist(rows, schema=schemas.schema("ingest_image")), path)
 
