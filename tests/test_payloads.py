@@ -146,3 +146,23 @@ def test_a_message_changed_in_place_is_caught_when_read(sim_log: Callable[..., P
         lp.get("head.rgb", 0)
     with artifacts.open_log_payloads(ingest_dir, cfg, {"head.rgb": np.arange(3)}) as lp:
         assert lp.get("head.rgb", 2).size == ix.size[2]
+
+
+def test_a_moved_log_given_at_its_new_path_is_followed(sim_log: Callable[..., Path], tmp_path: Path) -> None:
+    """`annotate run` on a log moved since the last run: every stage stays current, the shards read the
+    images from the new place and equal the first run's."""
+    from annotator.driver import RunOptions, run_pipeline
+
+    cfg = load_pipeline(pipeline_for("food_preparation"))
+    log = tmp_path / "a" / "ep.mcap"
+    log.parent.mkdir()
+    shutil.copyfile(sim_log(), log)
+    first = run_pipeline(RunOptions(logs=(log,), work=tmp_path / "work", out=tmp_path / "s1", workers=1), cfg)
+    assert first.ok, first.render()
+    moved = tmp_path / "b" / "ep.mcap"
+    moved.parent.mkdir()
+    log.rename(moved)
+    again = run_pipeline(RunOptions(logs=(moved,), work=tmp_path / "work", out=tmp_path / "s2", workers=1), cfg)
+    assert again.ok, again.render()
+    assert {s: c["done"] for s, c in again.counts().items()} == {s: 0 for s in again.counts()}
+    assert _digests(tmp_path / "s2")["data/shard-00000.parquet"] == _digests(tmp_path / "s1")["data/shard-00000.parquet"]

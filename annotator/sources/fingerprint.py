@@ -56,8 +56,8 @@ def verify_log_unchanged(log: Path, recorded: dict[str, Any] | None) -> None:
     p = Path(log)
     if not p.exists():
         raise LogError(
-            f"{p}: the log was moved or deleted since ingest; the shards read its images from it - put it "
-            "back, or rerun 'annotate ingest --force' on its new path"
+            f"{p}: the log was moved or deleted since ingest; its colour and depth images are read from it "
+            "(ingest indexes them) - put it back, or pass its new path to 'annotate run' or 'annotate ingest'"
         )
     if recorded is None:
         return
@@ -69,6 +69,6 @@ def verify_log_unchanged(log: Path, recorded: dict[str, Any] | None) -> None:
     sizes = [f[:2] for f in now["files"]]
     if sizes != [f[:2] for f in recorded.get("files", [])] or now["hash"] != recorded.get("hash"):
         raise LogError(
-            f"{p}: the log changed since ingest (size, modification time or content); the shards read its "
-            "images from it - rerun 'annotate ingest --force' and the later stages, or put the original back"
+            f"{p}: the log changed since ingest (its size or content); its colour and depth images are read "
+            "from it - put the original back, or rerun 'annotate ingest --force' and the later stages"
         )

@@ -224,12 +224,27 @@ def ingest_logs(
             require_log(log)  # a plan given as such may name a log that is gone since
             input_hash = log_hash(log) + (f":{plan.start_ns}-{plan.end_ns}" if plan.split else "")
             if work.is_current(ep, STAGE, config_hash, input_hash):
+                _follow_moved_log(work, ep, log)
                 rec = work.done_record(ep, STAGE) or {}
                 yield ep, {**rec.get("stats", {}), "skipped": True}
                 continue
             stats = ingest_one(plan, cfg, work)
             work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
             yield ep, {**stats, "skipped": False}
+
+
+def _follow_moved_log(work: Workdir, episode: str, log: Path) -> None:
+    """A current episode whose log was given from a new place (moved or copied, the same content by
+    ``log_hash``): its metadata names the new place, so the stages that read payloads from the log find
+    it. Nothing else changes (the marker, and so every later stage, stays current)."""
+    path = work.stage_dir(episode, STAGE) / artifacts.METADATA_FILE
+    md = artifacts.read_optional_json(path, None)
+    here = str(Path(log).resolve())
+    if not isinstance(md, dict) or md.get("source_log") in (None, here):
+        return
+    md["source_log"] = here
+    md[artifacts.SOURCE_FINGERPRINT_KEY] = log_fingerprint(Path(log))
+    atomic_write_json(path, md)
 
 
 def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
