@@ -2,15 +2,18 @@
 against the least work any converter must do, and the real-time factor.
 
 The least work: one bare read of every log with mcap's reader plus one write of the payload bytes to
-Parquet with the shards' codec (zstd, level [shard] zstd_level), in two variants: every topic of the log,
-and only what the shards carry (the configured cameras' colour and depth topics and the joint state and
-command streams; not the simulator-only segmentation and truth topics); the ratios are against the latter. Everything is measured side by side
-in one run, on the same simulated episodes; each executor row starts from an empty work folder (a Ray
-row includes starting and stopping its local cluster). Where the time goes: the per-stage wall seconds
-of the 1-worker local run, summed over the episodes.
+Parquet with the shards' codec (zstd, level [shard] zstd_level) of what the shards carry (the configured
+cameras' colour and depth topics and the joint state and command streams; not the simulator-only
+segmentation and truth topics; --every-topic: also of every topic). Everything is measured side by side on
+the same simulated episodes, in --repeat rounds: each round times the least work, then every executor row
+(each from an empty work folder; the Ray rows on one local cluster started beforehand), then the ingest +
+shard rows; ratios are taken within a round and the medians over the rounds printed, with the CPU seconds
+(user + system, this process and its finished children) of the local rows, which a busy shared machine
+disturbs less than wall time. Where the time goes: the per-stage wall seconds of the first local:1 run.
 
     .venv/bin/python benchmarks/bench_run.py [--episodes 3] [--seconds 6] [--resolution 640x480]
         [--executors local:1,local:2,ray:1,ray:2 | --no-ray] [--logs DIR (reuse simulated logs)] [--no-parts]
+        [--repeat N] [--every-topic]
 
 Also printed (unless --no-parts): ingest + shard alone, sequential in one process, for the payload path
 (colour and non-graph depth read from the log by the shard stage) and the copying path it replaced, both
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -78,6 +82,14 @@ def least_work(logs: list[Path], out: Path, zstd_level: int, topics: set[str] | 
             write_statistics=["log_time_ns"],
         )
     return time.perf_counter() - t0
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its children that have finished."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def ingest_and_shard(logs: list[Path], tmp: Path, copying: bool) -> tuple[float, float]:
@@ -146,6 +158,8 @@ def main() -> None:
     ap.add_argument("--no-ray", action="store_true", help="drop the ray rows of --executors")
     ap.add_argument("--logs", type=Path, default=None, help="a folder for the simulated logs (kept, reused)")
     ap.add_argument("--no-parts", action="store_true", help="skip the ingest + shard measurement")
+    ap.add_argument("--repeat", type=int, default=1, help="rounds (medians are printed)")
+    ap.add_argument("--every-topic", action="store_true", help="also time the least work over every topic")
     args = ap.parse_args()
 
     from _common import simulate
@@ -163,13 +177,6 @@ def main() -> None:
             print(f"simulated {args.episodes} episodes in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         sim_seconds = args.episodes * args.seconds
         cfg = load_pipeline(PIPELINE)
-        base_all = least_work(logs, tmp, cfg.shard.zstd_level)
-        base = least_work(logs, tmp, cfg.shard.zstd_level, shard_topics(cfg))
-        parts = {} if args.no_parts else {
-            "payloads from the log": ingest_and_shard(logs, tmp, copying=False),
-            "copying path (before #17)": ingest_and_shard(logs, tmp, copying=True),
-        }
-        rows, stage_secs = [], {}
         specs = [spec.split(":") for spec in args.executors.split(",")]
         if args.no_ray:
             specs = [s for s in specs if s[0] != "ray"]
@@ -180,42 +187,67 @@ def main() -> None:
             t0 = time.perf_counter()
             ray = ray_init(None, num_cpus=max(int(w) for ex, w in specs if ex == "ray"))
             ray_start = time.perf_counter() - t0
-        for ex, w in specs:
-            dt, res = timed_run(logs, tmp, ex, int(w))
-            rows.append((ex, int(w), dt, args.episodes / dt * 60.0, dt / base, sim_seconds / dt))
-            if not stage_secs:
-                for o in res.outcomes:
-                    for s, v in o.stage_seconds.items():
-                        stage_secs[s] = stage_secs.get(s, 0.0) + v
-                # the shards are written while the episodes run; this is what is left after the last one
-                stage_secs["shard (after the last episode)"] = (
-                    res.seconds - sum(o.seconds for o in res.outcomes) if int(w) == 1 else 0
-                )
+        # Rounds: in each, the least work, every executor row and the ingest + shard rows, one after the
+        # other; ratios are taken within a round (side by side), then the medians over the rounds.
+        wall: dict[str, list[float]] = {}
+        cpu: dict[str, list[float]] = {}
+        ratio: dict[str, list[float]] = {}
+        cpu_ratio: dict[str, list[float]] = {}
+        stage_secs: dict[str, float] = {}
+        base_all = least_work(logs, tmp, cfg.shard.zstd_level) if args.every_topic else None
+        for _round in range(args.repeat):
+            measured: dict[str, tuple[float, float]] = {}
+            c0 = cpu_seconds()
+            t_base = least_work(logs, tmp, cfg.shard.zstd_level, shard_topics(cfg))
+            measured["least work"] = (t_base, cpu_seconds() - c0)
+            for ex, w in specs:
+                c0 = cpu_seconds()
+                dt, res = timed_run(logs, tmp, ex, int(w))
+                measured[f"{ex}:{w}"] = (dt, cpu_seconds() - c0 if ex == "local" else float("nan"))
+                if not stage_secs and ex == "local" and int(w) == 1:
+                    for o in res.outcomes:
+                        for st, v in o.stage_seconds.items():
+                            stage_secs[st] = stage_secs.get(st, 0.0) + v
+                    # the shards are written while the episodes run; this is what is left after the last one
+                    stage_secs["shard (after the last episode)"] = res.seconds - sum(o.seconds for o in res.outcomes)
+            if not args.no_parts:
+                for name, copying in (("ingest + shard (payloads from the log)", False),
+                                      ("ingest + shard (copying path, before #17)", True)):
+                    t_in, t_sh = ingest_and_shard(logs, tmp, copying=copying)
+                    measured[name] = (t_in + t_sh, float("nan"))
+            for k, (dt, c) in measured.items():
+                wall.setdefault(k, []).append(dt)
+                cpu.setdefault(k, []).append(c)
+                ratio.setdefault(k, []).append(dt / t_base)
+                cpu_ratio.setdefault(k, []).append(c / measured["least work"][1])
         mb = sum(p.stat().st_size for p in logs) / 1e6
+        med = statistics.median
         print(
             f"{args.episodes} episodes x {args.seconds:g} s ({mb:.0f} MB of MCAP), three {args.resolution} RGB-D "
-            f"cameras at 30 Hz + 150 Hz streams; {os.cpu_count()} CPUs"
+            f"cameras at 30 Hz + 150 Hz streams; {os.cpu_count()} CPUs; medians of {args.repeat} rounds"
         )
-        print(f"least work (bare mcap read + zstd Parquet write of the payload), every topic: {base_all:.2f} s")
+        if base_all is not None:
+            print(f"least work (bare mcap read + zstd Parquet write of the payload), every topic: {base_all:.2f} s")
         print(
-            f"least work, only the topics the shards carry (rgb + depth of {len(cfg.cameras)} cameras, joint "
-            f"streams): {base:.2f} s  <- 'vs least work' below"
+            f"least work = bare mcap read + zstd Parquet write of the topics the shards carry (rgb + depth of "
+            f"{len(cfg.cameras)} cameras, joint streams): {med(wall['least work']):.2f} s"
         )
         print(
-            f"{'executor':8s} {'workers':>7s} {'seconds':>8s} {'episodes/min':>13s} {'vs least work':>14s} "
-            f"{'x real time':>12s}"
+            f"{'row':44s} {'seconds':>8s} {'vs least work':>14s} {'CPU s':>7s} {'CPU vs least':>13s} "
+            f"{'episodes/min':>13s} {'x real time':>12s}"
         )
-        for ex, w, dt, epm, ratio, rt in rows:
-            print(f"{ex:8s} {w:7d} {dt:8.2f} {epm:13.2f} {ratio:13.2f}x {rt:11.2f}x")
-        for name, (t_in, t_sh) in parts.items():
-            print(
-                f"ingest + shard only ({name}; sequential, one process, graph/align/cot not counted): "
-                f"ingest {t_in:.2f} s + shard {t_sh:.2f} s = {t_in + t_sh:.2f} s = {(t_in + t_sh) / base:.2f}x least work"
-            )
+        for k in wall:
+            dt = med(wall[k])
+            c = med(cpu[k]) if not any(v != v for v in cpu[k]) else float("nan")
+            cr = med(cpu_ratio[k]) if c == c else float("nan")
+            print(f"{k:44s} {dt:8.2f} {med(ratio[k]):13.2f}x {c:7.1f} {cr:12.2f}x "
+                  f"{args.episodes / dt * 60.0:13.2f} {sim_seconds / dt:11.2f}x")
+        print("  (ingest + shard rows: sequential in one process; the graph, align and cot stages not counted; "
+              "CPU s: user + system of this process and its finished children, local rows only)")
         if stage_secs:
             total = sum(stage_secs.values())
             print(
-                f"where the time goes ({rows[0][0]}:{rows[0][1]}, summed over episodes): "
+                "where the time goes (local:1, first round, summed over episodes): "
                 + ", ".join(f"{s} {v:.1f} s ({100 * v / total:.0f}%)" for s, v in stage_secs.items())
             )
         if ray_start is not None:
