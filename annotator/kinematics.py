@@ -137,24 +137,25 @@ class RobotModel:
 
     @classmethod
     def from_config(cls, robot: Any) -> RobotModel:
-        """From a ``RobotConfig`` (``[robot]``). Models are read-only once built: one per URDF file (path,
-        size, modification time) and ``[robot]`` keys is kept for the process (parsing the URDF costs more
-        than an episode's FK)."""
-        urdf = Path(robot.urdf)
+        """From a ``RobotConfig`` (``[robot]``): one model per process for a URDF (path, size, mtime) and
+        the section's names, so a worker builds the chain once, not once per episode (the model is never
+        changed after it is built)."""
+        grippers = getattr(robot, "grippers", ())
+
+        def build() -> RobotModel:
+            return cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints, grippers)
+
         try:
-            st = urdf.stat()
-            stamp: tuple[int, int] | None = (st.st_size, st.st_mtime_ns)
-        except OSError:
-            stamp = None  # the constructor names the missing file
-        key = (str(urdf), stamp, robot.base_frame, tuple(robot.joints), tuple(robot.end_effectors),
-               tuple(robot.graph_joints), repr(getattr(robot, "grippers", ())))
-        model = _MODELS.get(key) if stamp is not None else None
+            st = Path(robot.urdf).stat()
+        except OSError:  # the constructor says what is wrong
+            return build()
+        key = (str(Path(robot.urdf).resolve()), st.st_size, st.st_mtime_ns, robot.base_frame, tuple(robot.joints),
+               tuple(robot.end_effectors), tuple(robot.graph_joints), repr(grippers))
+        model = _MODELS.get(key)
         if model is None:
-            model = cls(robot.urdf, robot.base_frame, robot.joints, robot.end_effectors, robot.graph_joints,
-                        getattr(robot, "grippers", ()))
-            if stamp is not None:
-                _MODELS.clear()  # one robot per run: keep the latest only
-                _MODELS[key] = model
+            model = build()
+            _MODELS.clear()  # one robot at a time: a worker serves one pipeline
+            _MODELS[key] = model
         return model
 
     # ----------------------------------------------------------------------------- structure

@@ -6,13 +6,16 @@ episode's part of the log and writes ``W/episodes/<ep>/ingest/`` (docs/ARCHITECT
 folder"):
 
 - ``streams/<stream>.parquet``: ``<camera>.rgb|depth|segmentation`` (schema ``ingest_image``, payloads
-  exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes),
+  exactly as logged, never decoded; JPEG/PNG width and height read from the header bytes; only the
+  payloads a later stage computes on are kept, ``payload_policy``: the others' tables index the log;
+  the shard stage reads the colour and depth payloads from the log),
   ``<camera>.truth``, ``joint_state``, ``joint_command`` (``ingest_joints``), ``truth_object_poses``
   (``ingest_poses``). One row per message in log order, written in row groups as they fill (64 images,
   4096 joint or pose rows), so memory does not grow with the log's length.
 - ``camera_info.json``: the first CameraInfo of each camera (else ``[cameras.X] intrinsics``).
 - ``tf_static.json``: every transform of the tf_static topic (tf2_msgs/TFMessage or tf/tfMessage).
-- ``metadata.json``: the episode, the log, its topics, and the simulator's episode metadata.
+- ``metadata.json``: the episode, the log and its fingerprint (``sources.fingerprint``), its topics, the
+  streams whose payloads the shard stage reads from the log, and the simulator's episode metadata.
 
 An episode whose completion marker matches the config (sections robot, cameras, streams, episodes) and
 the log (size + hash of its first and last MiB, and the episode's window) is skipped.
@@ -20,7 +23,6 @@ the log (size + hash of its first and last MiB, and the episode's window) is ski
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +36,7 @@ from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.ingest_streams import StreamPlan, StreamWriter, msg_field
+from annotator.sources.fingerprint import log_fingerprint, log_hash
 from annotator.workdir import Workdir, atomic_write_json
 
 STAGE = "ingest"
@@ -48,22 +51,14 @@ TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
 STRING_TYPES = ("std_msgs/msg/String",)
 
 
-def log_hash(log: Path) -> str:
-    """Size and SHA-256 of the first and last MiB of every file of the log (a bag folder: sorted)."""
-    p = Path(log)
-    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-    h = hashlib.sha256()
-    for f in files:
-        size = f.stat().st_size
-        h.update(f"{f.relative_to(p) if p.is_dir() else f.name}:{size}\n".encode())
-        with open(f, "rb") as fh:
-            h.update(fh.read(1 << 20))
-            if size > 2 << 20:
-                fh.seek(size - (1 << 20))
-                h.update(fh.read(1 << 20))
-            elif size > 1 << 20:
-                h.update(fh.read())
-    return h.hexdigest()[:16]
+def payload_policy(cfg: PipelineConfig, stream: str) -> tuple[bool, bool]:
+    """``(stored, from_log)`` for image stream ``stream`` (``<camera>.<kind>``): whether ingest keeps its
+    payloads in its table (what the graph stage computes on: the ``[graph]`` camera's depth and
+    segmentation), and whether the shard stage reads them from the log (every colour and depth stream:
+    the log is read once more, in order, and each payload is written once, never copied through the
+    work folder). A stream not stored is an index of the log (``sources.payloads.LogPayloads``)."""
+    camera, _, kind = stream.rpartition(".")
+    return camera == cfg.graph.camera and kind in ("depth", "segmentation"), kind in ("rgb", "depth")
 
 
 # ----------------------------------------------------------------------------- the plan of one log
@@ -82,13 +77,15 @@ def stream_plans(cfg: PipelineConfig) -> list[StreamPlan]:
         ):
             topic = getattr(cam, kind)
             if topic:
+                name = f"{cam_name}.{kind}"
                 plans.append(
                     StreamPlan(
-                        f"{cam_name}.{kind}",
+                        name,
                         normalize_topic(topic),
                         "image",
                         accepted,
                         f"[cameras.{cam_name}] {kind}",
+                        *payload_policy(cfg, name),
                     )
                 )
         if cam.truth:
@@ -227,12 +224,27 @@ def ingest_logs(
             require_log(log)  # a plan given as such may name a log that is gone since
             input_hash = log_hash(log) + (f":{plan.start_ns}-{plan.end_ns}" if plan.split else "")
             if work.is_current(ep, STAGE, config_hash, input_hash):
+                _follow_moved_log(work, ep, log)
                 rec = work.done_record(ep, STAGE) or {}
                 yield ep, {**rec.get("stats", {}), "skipped": True}
                 continue
             stats = ingest_one(plan, cfg, work)
             work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
             yield ep, {**stats, "skipped": False}
+
+
+def _follow_moved_log(work: Workdir, episode: str, log: Path) -> None:
+    """A current episode whose log was given from a new place (moved or copied, the same content by
+    ``log_hash``): its metadata names the new place, so the stages that read payloads from the log find
+    it. Nothing else changes (the marker, and so every later stage, stays current)."""
+    path = work.stage_dir(episode, STAGE) / artifacts.METADATA_FILE
+    md = artifacts.read_optional_json(path, None)
+    here = str(Path(log).resolve())
+    if not isinstance(md, dict) or md.get("source_log") in (None, here):
+        return
+    md["source_log"] = here
+    md[artifacts.SOURCE_FINGERPRINT_KEY] = log_fingerprint(Path(log))
+    atomic_write_json(path, md)
 
 
 def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
@@ -380,6 +392,9 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                     "log_metadata": records,
                     "trimmed_messages": dict(sorted(src.trimmed.items())),
                     "window_ns": list(window) if window else None,
+                    artifacts.SOURCE_FINGERPRINT_KEY: log_fingerprint(log),
+                    # the image streams whose payloads the shard stage reads from the log
+                    artifacts.LOG_PAYLOADS_KEY: sorted(p.name for p in plans if p.kind == "image" and p.from_log),
                 },
             )
         duration = (last_time - first_time) / 1e9 if first_time is not None else 0.0
