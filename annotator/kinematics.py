@@ -272,6 +272,67 @@ class RobotModel:
         return self.link_poses(q, links)[..., :3, 3]
 
 
+def urdf_names(urdf: Path, where: str = "[robot] urdf") -> tuple[set[str], dict[str, str]]:
+    """The link names and ``{joint: type}`` of a URDF, read as XML only (no torch: fast, for checks)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(urdf).getroot()
+    except (ET.ParseError, OSError) as err:
+        raise RobotModelError(f"{where}: {urdf} cannot be parsed ({err}); fix the file") from err
+
+    def local(tag: str) -> str:
+        return tag.rsplit("}", 1)[-1]
+
+    if local(root.tag) != "robot":
+        raise RobotModelError(f"{where}: {urdf} is XML but not a URDF (root <{local(root.tag)}>); fix [robot] urdf")
+    links = {str(e.get("name")) for e in root if local(e.tag) == "link"}
+    joints = {str(e.get("name")): str(e.get("type")) for e in root if local(e.tag) == "joint"}
+    return links, joints
+
+
+def check_robot_names(robot: Any, source: Path) -> None:
+    """When a pipeline is loaded: the URDF parses and holds every name ``[robot]`` uses, the joints
+    (movable), graph joints, base frame and end effectors. (Camera frames may hang from a URDF link
+    through the log's /tf_static: ``check_camera_frame`` at ingest.)"""
+    urdf = Path(robot.urdf)
+    links, joints = urdf_names(urdf, f"{source}: [robot] urdf")
+
+    def some(names: Sequence[str] | set[str]) -> str:
+        return ", ".join(sorted(names)[:6]) + (", ..." if len(names) > 6 else "")
+
+    for key, names in (("joints", robot.joints), ("graph_joints", robot.graph_joints)):
+        for name in names:
+            if name not in joints:
+                raise RobotModelError(
+                    f"{source}: [robot] {key}: joint '{name}' is not in {urdf} (its joints: {some(set(joints))})"
+                )
+            if key == "joints" and joints[name] == "fixed":
+                raise RobotModelError(f"{source}: [robot] joints: '{name}' is a fixed joint of {urdf}; remove it")
+    for key, names in (("base_frame", (robot.base_frame,)), ("end_effectors", robot.end_effectors)):
+        for name in names:
+            if name not in links:
+                raise RobotModelError(
+                    f"{source}: [robot] {key}: link '{name}' is not in {urdf} (its links: {some(links)})"
+                )
+
+
+def check_camera_frame(urdf: Path, tf_static: Sequence[dict[str, Any]], frame: str, key: str, log: Path) -> None:
+    """A camera's frame is a URDF link or hangs from one through ``tf_static``; else a GeometryError
+    (what the graph stage would find later, found at ingest)."""
+    links, _ = urdf_names(urdf)
+    lookup = {str(r["child"]).lstrip("/"): str(r["parent"]).lstrip("/") for r in tf_static}
+    cur, seen = frame.lstrip("/"), set()
+    while cur not in links and cur in lookup and cur not in seen:
+        seen.add(cur)
+        cur = lookup[cur]
+    if cur not in links:
+        raise GeometryError(
+            f"{log}: {key} '{frame}' is neither a link of {urdf} nor mounted on one through /tf_static "
+            f"(the chain ends at '{cur}'); fix {key} or publish the camera's mount on /tf_static"
+        )
+
+
 def _build_chain(text: str, urdf: Path) -> tuple[Any, Any]:
     import pytorch_kinematics as pk
     import torch

@@ -364,6 +364,12 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                     "source": "config",
                 }
 
+            # the graph camera's mount, found now rather than after align (the graph stage needs it)
+            from annotator.kinematics import check_camera_frame
+
+            g = cfg.graph.camera
+            check_camera_frame(cfg.robot.urdf, list(tf.values()), cfg.cameras[g].frame,
+                               f"[cameras.{g}] frame", log)
             records = src.metadata()
             if not md_topic and records.get("episode"):
                 sim = _metadata_from_record(records["episode"], f"{log}: MCAP metadata 'episode'")
