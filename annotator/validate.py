@@ -3,8 +3,10 @@
 Checks, each reported with its first problem (file, row, column) and a count of the others:
 ``meta`` (info, episodes, stats, split present and readable), ``schema_version`` (known, and which
 annotator wrote each file), ``columns`` (every column of the schema with its type), ``indices``
-(episode/frame/global indices against meta/episodes.jsonl), ``stamps`` (strictly increasing within
-an episode), ``finite`` (no NaN or infinity in numbers), ``images`` (JPEG/PNG markers on every row,
+(episode/frame/global indices against meta/episodes.jsonl), ``stamps`` (within an episode ``stamp_ns``
+> 0 and strictly increasing, ``timestamp`` strictly increasing and equal to ``(stamp_ns - the episode's
+first stamp_ns) / 1e9`` within 1 us), ``statistics`` (each row group's Parquet min/max/null count, where
+written, equal to its data: readers prune row groups by them), ``finite`` (no NaN or infinity in numbers), ``images`` (JPEG/PNG markers on every row,
 full decode of a sample), ``depth`` (sizes, PNG decode of a sample), ``stats`` (present, complete and
 equal to statistics recomputed from the rows), ``split`` (every episode in exactly one split).
 The data files are read one row group at a time.
@@ -33,6 +35,7 @@ CHECKS = (
     "columns",
     "indices",
     "stamps",
+    "statistics",
     "finite",
     "images",
     "depth",
@@ -41,6 +44,8 @@ CHECKS = (
 )
 STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99")
 JPEG_SOI, JPEG_EOI, PNG_MAGIC = b"\xff\xd8", b"\xff\xd9", b"\x89PNG\r\n\x1a\n"
+# |timestamp - (stamp_ns - first stamp_ns) / 1e9| allowed, seconds.
+TIMESTAMP_TOLERANCE_S = 1e-6
 FINITE_COLUMNS = (C.TIMESTAMP, C.OBSERVATION_STATE, C.ACTION, C.GRAPH_NODE_POSITIONS)
 
 
@@ -217,6 +222,8 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
     state_acc, action_acc = _Acc(), _Acc()
     seen_rows: dict[int, int] = defaultdict(int)
     last_stamp: dict[int, int] = {}
+    first_stamp: dict[int, int] = {}
+    last_time: dict[int, float] = {}
     last_frame: dict[int, int] = {}
     expect_index = 0
     writers = set()
@@ -267,6 +274,8 @@ def validate_shards(path: Path, sample: int | None = 4) -> Report:
             _check_indices(
                 report, fpath, t, row0, eps_by_index, rel, seen_rows, last_frame, last_stamp, expect_index
             )
+            _check_timestamps(report, fpath, t, row0, first_stamp, last_time)
+            _check_statistics(report, fpath, pf, g, t)
             expect_index += n
             _check_finite(report, fpath, t, row0)
             _check_images(report, fpath, t, row0, image_cols, sample)
@@ -351,6 +360,8 @@ def _check_indices(
         last_frame[e] = int(fr[i])
         seen[e] += 1
         if st is not None:
+            if st[i] <= 0:
+                report.add("stamps", f"{_where(fpath, t, row0, i)}: stamp_ns {st[i]} is not a time (must be > 0)")
             if e in last_stamp and st[i] <= last_stamp[e]:
                 report.add(
                     "stamps",
@@ -358,6 +369,78 @@ def _check_indices(
                     f"{last_stamp[e]}",
                 )
             last_stamp[e] = int(st[i])
+
+
+def _check_timestamps(
+    report: Report, fpath: Path, t: pa.Table, row0: int, first_stamp: dict[int, int], last_time: dict[int, float]
+) -> None:
+    """``timestamp`` (LeRobot's seconds from the episode start) strictly increases and is the header
+    stamp's offset from the episode's first frame."""
+    cols = t.schema.names
+    if not all(c in cols for c in (C.EPISODE_INDEX, C.STAMP_NS, C.TIMESTAMP)):
+        return
+    ep = t.column(C.EPISODE_INDEX).to_numpy()
+    st = t.column(C.STAMP_NS).to_numpy()
+    ts = np.asarray(t.column(C.TIMESTAMP).to_numpy(zero_copy_only=False), dtype=np.float64)
+    for i in range(t.num_rows):
+        e = int(ep[i])
+        first = first_stamp.setdefault(e, int(st[i]))
+        want = (int(st[i]) - first) / 1e9
+        if not abs(ts[i] - want) <= TIMESTAMP_TOLERANCE_S:
+            report.add(
+                "stamps",
+                f"{_where(fpath, t, row0, i)}: timestamp {ts[i]:.9f} s is not (stamp_ns - the episode's first "
+                f"stamp_ns) = {want:.9f} s; rebuild the shards with 'annotate shard'",
+            )
+        if e in last_time and not ts[i] > last_time[e]:
+            report.add(
+                "stamps", f"{_where(fpath, t, row0, i)}: timestamp {ts[i]:.9f} is not after the previous {last_time[e]:.9f}"
+            )
+        last_time[e] = float(ts[i])
+
+
+def _leaf_columns(schema: pa.Schema) -> dict[int, str]:
+    """Parquet leaf column index -> top-level field name, for fields with one numeric leaf."""
+    def leaves(typ: pa.DataType) -> list[pa.DataType]:
+        if pa.types.is_list(typ) or pa.types.is_large_list(typ) or pa.types.is_fixed_size_list(typ):
+            return leaves(typ.value_type)
+        if pa.types.is_struct(typ):
+            return [leaf for i in range(typ.num_fields) for leaf in leaves(typ.field(i).type)]
+        return [typ]
+
+    out: dict[int, str] = {}
+    k = 0
+    for f in schema:
+        ls = leaves(f.type)
+        if len(ls) == 1 and (pa.types.is_integer(ls[0]) or pa.types.is_floating(ls[0])):
+            out[k] = f.name
+        k += len(ls)
+    return out
+
+
+def _check_statistics(report: Report, fpath: Path, pf: pq.ParquetFile, g: int, t: pa.Table) -> None:
+    """A row group's min/max/null count in the footer against its data (written for the index and time
+    columns: a reader that filters on them skips row groups by these numbers)."""
+    rg = pf.metadata.row_group(g)
+    for j, name in _leaf_columns(pf.schema_arrow).items():
+        stats = rg.column(j).statistics
+        if stats is None or name not in t.schema.names:
+            continue
+        col = t.column(name)
+        flat = col.combine_chunks()
+        while not (pa.types.is_integer(flat.type) or pa.types.is_floating(flat.type)):
+            flat = pc.list_flatten(flat)
+        if stats.has_null_count and not (pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type)):
+            if stats.null_count != col.null_count:
+                report.add("statistics", f"{fpath}: row group {g}, column '{name}': the footer says "
+                           f"{stats.null_count} nulls, the data has {col.null_count}")
+        if not stats.has_min_max or len(flat) == flat.null_count:
+            continue
+        mm = pc.min_max(flat).as_py()
+        for which, claimed in (("min", stats.min), ("max", stats.max)):
+            if claimed != mm[which]:
+                report.add("statistics", f"{fpath}: row group {g}, column '{name}': the footer's {which} is "
+                           f"{claimed}, the data's is {mm[which]}; the file is damaged - rebuild the shards")
 
 
 def _check_finite(report: Report, fpath: Path, t: pa.Table, row0: int) -> None:

@@ -33,11 +33,27 @@ JOINTS = (
 OBJECTS = ("fish", "pepper", "egg", "plate")
 INSTRUCTION = "I want to eat spicy river food."
 
-URDF = """<?xml version="1.0"?>
-<robot name="synthetic_bimanual">
-  <link name="base_link"/>
-</robot>
-"""
+def stub_urdf(joints: tuple[str, ...] | list[str], end_effectors: tuple[str, ...] = ("left_tcp", "right_tcp"),
+              name: str = "synthetic_bimanual") -> str:
+    """A URDF that names what a pipeline names (the loader checks them): per arm (the joints that
+    start with its end effector's prefix) a chain of revolute joints, fingers prismatic, then the end
+    effector on a fixed joint. Never used for FK by the synthetic tests."""
+    parts = ['<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="base_link"/>']
+    for ee in end_effectors:
+        arm = ee.split("_", 1)[0]
+        parent = "base_link"
+        for j in [j for j in joints if j.startswith(arm + "_")]:
+            kind = "prismatic" if "finger" in j or "gripper" in j else "revolute"
+            parts += [f'  <link name="{j}_link"/>',
+                      f'  <joint name="{j}" type="{kind}"><parent link="{parent}"/><child link="{j}_link"/>'
+                      '<axis xyz="0 0 1"/><limit lower="0" upper="0.04" effort="1" velocity="1"/></joint>']
+            parent = f"{j}_link"
+        parts += [f'  <link name="{ee}"/>',
+                  f'  <joint name="{ee}_fixed" type="fixed"><parent link="{parent}"/><child link="{ee}"/></joint>']
+    return "\n".join([*parts, "</robot>", ""])
+
+
+URDF = stub_urdf(JOINTS)
 
 
 def pipeline_toml(urdf: Path, action_horizon: int = 8, row_group_rows: int = 16, depth: bool = True) -> str:

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from _synthetic import stub_urdf
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -31,6 +32,7 @@ from annotator.workdir import Workdir
 
 ROOT = Path(__file__).resolve().parent.parent
 FOOD_TOML = ROOT / "pipelines" / "sim_food_preparation.toml"
+FOOD_JOINTS = load_pipeline(FOOD_TOML).robot.joints
 
 OPEN, CLOSED_FISH, CLOSED_PEPPER = 0.04, 0.0275, 0.022
 PLATE = (0.34, 0.0, 0.76)
@@ -64,7 +66,7 @@ def toml_text(urdf: Path, **cot: Any) -> str:
 def write_pipeline(root: Path, **cot: Any) -> PipelineConfig:
     root.mkdir(parents=True, exist_ok=True)
     urdf = root / "robot.urdf"
-    urdf.write_text('<?xml version="1.0"?>\n<robot name="stub"><link name="base_link"/></robot>\n')
+    urdf.write_text(stub_urdf(FOOD_JOINTS, name="stub"))
     toml = root / "pipeline.toml"
     openai = {k[len("openai."):]: v for k, v in cot.items() if k.startswith("openai.")}
     plain = {k: v for k, v in cot.items() if not k.startswith("openai.")}

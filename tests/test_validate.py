@@ -153,3 +153,79 @@ def test_nan_in_node_positions_names_column(damaged: Callable[..., Path]) -> Non
 
     line = _only_failure(validate_shards(damaged(nan)).render(), "finite")
     assert "row 5 (episode 0, frame 5): column 'graph.node_positions'" in line
+
+
+# ------------------------------------------------------------- what trainers rely on: time and footers
+
+
+def _shift(t: pa.Table, name: str, rows: range, by: float) -> pa.Table:
+    v = t.column(name).to_pylist()
+    for i in rows:
+        v[i] = v[i] + (type(v[i]))(by)
+    return _set(t, name, v)
+
+
+def test_timestamp_going_backwards(damaged: Callable[..., Path]) -> None:
+    def back(t: pa.Table) -> pa.Table:
+        ts = t.column("timestamp").to_pylist()
+        ts[12] = ts[10]
+        return _set(t, "timestamp", ts)
+
+    line = _only_failure(validate_shards(damaged(back)).render(), "stamps")
+    assert "row 12 (episode 0, frame 12): timestamp" in line
+
+
+def test_timestamp_shifted_from_the_stamps(damaged: Callable[..., Path]) -> None:
+    line = _only_failure(validate_shards(damaged(lambda t: _shift(t, "timestamp", range(40, 80), 0.5))).render(),
+                         "stamps")
+    assert "row 40 (episode 1, frame 0): timestamp 0.500000000 s is not (stamp_ns" in line
+
+
+def test_one_stamp_shifted_but_still_increasing(damaged: Callable[..., Path]) -> None:
+    line = _only_failure(validate_shards(damaged(lambda t: _shift(t, "stamp_ns", range(20, 21), 5_000_000))).render(),
+                         "stamps")
+    assert "row 20 (episode 0, frame 20): timestamp" in line
+
+
+def test_stamp_ns_zero(damaged: Callable[..., Path]) -> None:
+    def zero(t: pa.Table) -> pa.Table:
+        st = t.column("stamp_ns").to_pylist()
+        st[0] = 0
+        return _set(t, "stamp_ns", st)
+
+    line = _only_failure(validate_shards(damaged(zero)).render(), "stamps")
+    assert "row 0 (episode 0, frame 0): stamp_ns 0 is not a time" in line
+
+
+def test_timestamp_within_a_microsecond_passes(damaged: Callable[..., Path]) -> None:
+    report = validate_shards(damaged(lambda t: _shift(t, "timestamp", range(1, 80, 2), 0.9e-6)))
+    assert report.ok, report.render()
+
+
+def test_row_group_statistics_that_disagree_with_the_data(clean: Path, tmp_path: Path) -> None:
+    """A footer whose max of ``stamp_ns`` (row group 0) is not the data's: the bytes of the value are
+    patched in place (same length), the pages stay as written."""
+    import struct
+
+    out = tmp_path / "S"
+    shutil.copytree(clean, out)
+    f = out / FILE
+    pf = pq.ParquetFile(f)
+    j = pf.schema_arrow.names.index("stamp_ns")
+    real = pf.metadata.row_group(0).column(j).statistics.max
+    raw = bytearray(f.read_bytes())
+    footer_len = struct.unpack("<i", raw[-8:-4])[0]
+    start = len(raw) - 8 - footer_len
+    old, new = struct.pack("<q", real), struct.pack("<q", real + 7)
+    footer = bytes(raw[start:-8])
+    assert footer.count(old) >= 1
+    raw[start:-8] = footer.replace(old, new)
+    f.write_bytes(bytes(raw))
+    assert pq.ParquetFile(f).metadata.row_group(0).column(j).statistics.max == real + 7
+    line = _only_failure(validate_shards(out).render(), "statistics")
+    assert f"row group 0, column 'stamp_ns': the footer's max is {real + 7}, the data's is {real}" in line
+
+
+def test_clean_shards_pass_every_time_check(clean: Path) -> None:
+    text = validate_shards(clean).render()
+    assert "  ok   stamps" in text and "  ok   statistics" in text
