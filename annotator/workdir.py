@@ -198,11 +198,16 @@ class Workdir:
         with atomic_dir(self.stage_dir(episode, stage)) as tmp:
             yield tmp
 
-    def mark_done(self, episode: str, stage: str, config_hash: str, input_hash: str, stats: dict[str, Any]) -> None:
-        atomic_write_json(
-            self.stage_dir(episode, stage) / DONE,
-            {"stage": stage, "episode": episode, "config_hash": config_hash, "input_hash": input_hash, "stats": stats},
-        )
+    def mark_done(
+        self, episode: str, stage: str, config_hash: str, input_hash: str, stats: dict[str, Any],
+        source: dict[str, Any] | None = None,
+    ) -> None:
+        """Write the marker; ``source``: what the stage read from outside the work folder (ingest: the
+        log's identity, ``annotator.sources.digest.LogIdentity``)."""
+        rec = {"stage": stage, "episode": episode, "config_hash": config_hash, "input_hash": input_hash, "stats": stats}
+        if source is not None:
+            rec["source"] = source
+        atomic_write_json(self.stage_dir(episode, stage) / DONE, rec)
         self.clear_failed(episode, stage)
 
     def failed_path(self, episode: str, stage: str) -> Path:

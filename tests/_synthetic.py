@@ -34,15 +34,22 @@ OBJECTS = ("fish", "pepper", "egg", "plate")
 INSTRUCTION = "I want to eat spicy river food."
 
 def stub_urdf(joints: tuple[str, ...] | list[str], end_effectors: tuple[str, ...] = ("left_tcp", "right_tcp"),
-              name: str = "synthetic_bimanual") -> str:
+              name: str = "synthetic_bimanual", links: tuple[str, ...] = ()) -> str:
     """A URDF that names what a pipeline names (the loader checks them): per arm (the joints that
-    start with its end effector's prefix) a chain of revolute joints, fingers prismatic, then the end
-    effector on a fixed joint. Never used for FK by the synthetic tests."""
+    start with its end effector's prefix; the first arm also gets those of no arm) a chain of revolute
+    joints, fingers prismatic, then the end effector on a fixed joint; ``links`` fixed on the base.
+    Never used for FK by the synthetic tests."""
     parts = ['<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="base_link"/>']
-    for ee in end_effectors:
-        arm = ee.split("_", 1)[0]
+    for link in links:
+        parts += [f'  <link name="{link}"/>',
+                  f'  <joint name="{link}_fixed" type="fixed"><parent link="base_link"/><child link="{link}"/></joint>']
+    arms = [ee.split("_", 1)[0] for ee in end_effectors]
+    for k, ee in enumerate(end_effectors):
+        arm = arms[k]
         parent = "base_link"
-        for j in [j for j in joints if j.startswith(arm + "_")]:
+        mine = [j for j in joints if j.startswith(arm + "_")
+                or (k == 0 and not any(j.startswith(a + "_") for a in arms))]
+        for j in mine:
             kind = "prismatic" if "finger" in j or "gripper" in j else "revolute"
             parts += [f'  <link name="{j}_link"/>',
                       f'  <joint name="{j}" type="{kind}"><parent link="{parent}"/><child link="{j}_link"/>'

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from _synthetic import stub_urdf
 
 from annotator import rosmsg
 from annotator.config import load_pipeline
@@ -22,7 +23,6 @@ from annotator.stages.ingest import ingest_logs
 from annotator.workdir import Workdir
 
 ROOT = Path(__file__).resolve().parent.parent
-URDF = ROOT / "sample_data" / "robots" / "bimanual_panda" / "bimanual_panda.urdf"
 FORMATS = ("mcap", "rosbag2", "rosbag1")
 SUFFIX = {"mcap": ".mcap", "rosbag2": "", "rosbag1": ".bag"}
 JOINTS = ["b_joint", "a_joint", "c_joint"]
@@ -57,7 +57,9 @@ truth_object_poses = "/sim/truth/object_poses"
 
 
 def write_pipeline(tmp: Path, extra: str = "", **replace: str) -> Path:
-    text = PIPELINE.format(urdf=URDF, extra=extra)
+    urdf = tmp / "tiny.urdf"  # names what the pipeline names (checked when the pipeline is loaded)
+    urdf.write_text(stub_urdf(JOINTS, links=("head_camera_optical_frame", "wrist_optical")))
+    text = PIPELINE.format(urdf=urdf, extra=extra)
     for old, new in replace.items():
         text = text.replace(old, new)
     path = tmp / "tiny.toml"

@@ -28,6 +28,7 @@ from annotator.sources.base import (
     normalize_topic,
     similar_topics,
 )
+from annotator.sources.digest import LogDigest
 
 __all__ = [
     "LogSource",
@@ -99,17 +100,19 @@ def detect_format(path: Path) -> tuple[SourceFormat, Path]:
     )
 
 
-def open_log(path: Path | str) -> LogSource:
-    """Open a log for reading (a context manager)."""
+def open_log(path: Path | str, digest: LogDigest | None = None) -> LogSource:
+    """Open a log for reading (a context manager). With ``digest``, the bytes the reader reads feed the
+    log's content digest (``annotator.sources.digest``)."""
     fmt, target = detect_format(Path(path))
+    fd = digest.for_file(target) if digest is not None else None
     if fmt == "mcap":
         from annotator.sources.mcap_source import McapSource
 
-        return McapSource(target)
+        return McapSource(target, fd)
     if fmt == "lerobot":
         from annotator.sources.lerobot_source import LeRobotSource
 
         return LeRobotSource(target)
     from annotator.sources.bag_source import BagSource
 
-    return BagSource(target, ros1=fmt == "rosbag1")
+    return BagSource(target, ros1=fmt == "rosbag1", digest=fd)

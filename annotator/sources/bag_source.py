@@ -32,10 +32,11 @@ from annotator.sources.base import (
     merge_topic,
     normalize_topic,
 )
+from annotator.sources.digest import DigestingFile, FileDigest
 
 
 class BagSource(LogSource):
-    def __init__(self, path: Path, ros1: bool) -> None:
+    def __init__(self, path: Path, ros1: bool, digest: FileDigest | None = None) -> None:
         super().__init__(path)
         self._ros1 = ros1
         self.format = "rosbag1" if ros1 else "rosbag2"
@@ -50,6 +51,9 @@ class BagSource(LogSource):
 
                 self._reader = Reader2(self.path)
             self._reader.open()
+            if ros1 and digest is not None and getattr(self._reader, "bio", None) is not None:
+                # the chunk reads feed the content digest (what open() read is read again at the end)
+                self._reader.bio = DigestingFile(self._reader.bio, digest)
         except Exception as err:  # rosbags raises ReaderError, but also yaml/sqlite/struct errors
             hint = "reindex it with 'rosbag reindex'" if ros1 else "check metadata.yaml and the storage files"
             raise LogError(f"{self.path}: unreadable {kind} ({_reason(err)}); {hint}") from err

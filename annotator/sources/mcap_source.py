@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from annotator import rosmsg
 from annotator.errors import LogError, TopicError
@@ -25,6 +25,7 @@ from annotator.sources.base import (
     merge_topic,
     normalize_topic,
 )
+from annotator.sources.digest import DigestingFile, FileDigest
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -32,13 +33,14 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 class McapSource(LogSource):
     format = "mcap"
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, digest: FileDigest | None = None) -> None:
         from mcap.exceptions import McapError
         from mcap.reader import make_reader
 
         super().__init__(path)
         size = self.path.stat().st_size
-        self._fh: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+        # every byte the reader reads also feeds the log's content digest (when ingest asks for it)
+        self._fh: Any = DigestingFile(open(self.path, "rb"), digest)  # noqa: SIM115 - closed in close()
         try:
             head = self._fh.read(len(MCAP_MAGIC))
             if head != MCAP_MAGIC:

@@ -14,13 +14,16 @@ folder"):
 - ``tf_static.json``: every transform of the tf_static topic (tf2_msgs/TFMessage or tf/tfMessage).
 - ``metadata.json``: the episode, the log, its topics, and the simulator's episode metadata.
 
-An episode whose completion marker matches the config (sections robot, cameras, streams, episodes) and
-the log (size + hash of its first and last MiB, and the episode's window) is skipped.
+An episode whose completion marker matches the config (sections robot, cameras, streams, episodes), the
+episode's window and the log is skipped. The log is matched by its identity (``annotator.sources.digest``),
+which the marker records as ``"source"``: every file's size and mtime (equal: the log is unchanged, nothing
+is read) and a content digest of every byte (the sizes equal but an mtime not: the digest decides),
+computed from the bytes the reader reads while ingesting. ``check_log`` is that check for a later stage
+that reads the log again.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +37,7 @@ from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.ingest_streams import StreamPlan, StreamWriter, msg_field
+from annotator.sources.digest import LogDigest, LogIdentity, check_unchanged
 from annotator.workdir import Workdir, atomic_write_json
 
 STAGE = "ingest"
@@ -48,22 +52,23 @@ TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
 STRING_TYPES = ("std_msgs/msg/String",)
 
 
-def log_hash(log: Path) -> str:
-    """Size and SHA-256 of the first and last MiB of every file of the log (a bag folder: sorted)."""
-    p = Path(log)
-    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-    h = hashlib.sha256()
-    for f in files:
-        size = f.stat().st_size
-        h.update(f"{f.relative_to(p) if p.is_dir() else f.name}:{size}\n".encode())
-        with open(f, "rb") as fh:
-            h.update(fh.read(1 << 20))
-            if size > 2 << 20:
-                fh.seek(size - (1 << 20))
-                h.update(fh.read(1 << 20))
-            elif size > 1 << 20:
-                h.update(fh.read())
-    return h.hexdigest()[:16]
+def recorded_source(work: Workdir, episode: str) -> LogIdentity | None:
+    """The log identity (content digest, file sizes and mtimes) the ingest marker of ``episode`` records."""
+    rec = work.done_record(episode, STAGE)
+    return LogIdentity.from_json(rec.get("source")) if rec else None
+
+
+def check_log(work: Workdir, episode: str, log: Path) -> None:
+    """For a stage that reads the log again: ``LogError`` unless ``log`` is the content ingest read."""
+    check_unchanged(Path(log), recorded_source(work, episode), episode)
+
+
+def _is_current(work: Workdir, episode: str, config_hash: str, window: str, log: Path) -> bool:
+    rec = work.done_record(episode, STAGE)
+    if not rec or rec.get("config_hash") != config_hash:
+        return False
+    source = LogIdentity.from_json(rec.get("source"))
+    return source is not None and rec.get("input_hash") == source.digest + window and source.matches(log)
 
 
 # ----------------------------------------------------------------------------- the plan of one log
@@ -225,25 +230,30 @@ def ingest_logs(
                 )
             seen[ep] = log
             require_log(log)  # a plan given as such may name a log that is gone since
-            input_hash = log_hash(log) + (f":{plan.start_ns}-{plan.end_ns}" if plan.split else "")
-            if work.is_current(ep, STAGE, config_hash, input_hash):
+            window = f":{plan.start_ns}-{plan.end_ns}" if plan.split else ""
+            if _is_current(work, ep, config_hash, window, log):
                 rec = work.done_record(ep, STAGE) or {}
                 yield ep, {**rec.get("stats", {}), "skipped": True}
                 continue
-            stats = ingest_one(plan, cfg, work)
-            work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
+            digest = LogDigest(log)  # fed by the reader's own reads; the rest read at the end
+            stats = ingest_one(plan, cfg, work, digest)
+            source = LogIdentity(digest.hexdigest(), digest.identity)
+            work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=source.digest + window, stats=stats,
+                           source=source.to_json())
             yield ep, {**stats, "skipped": False}
 
 
-def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
+def ingest_one(
+    plan: EpisodePlan, cfg: PipelineConfig, work: Workdir, digest: LogDigest | None = None
+) -> dict[str, Any]:
     """Read one episode (its log, or its window of a split log) into ``W/episodes/<episode>/ingest``
-    (atomically); return the stats."""
+    (atomically); return the stats. With ``digest``, the bytes read feed the log's content digest."""
     from annotator.sources import normalize_topic, open_log
 
     log, episode = Path(plan.log), plan.episode
     window = (plan.start_ns, plan.end_ns) if plan.split else None
 
-    with open_log(log) as src:
+    with open_log(log, digest) as src:
         topics = src.topics()
         plans = stream_plans(cfg)
         for p in plans:
