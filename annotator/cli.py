@@ -11,11 +11,15 @@ import sys
 import traceback
 from pathlib import Path
 from types import ModuleType
-from typing import Annotated, cast
+from typing import TYPE_CHECKING, Annotated, cast
 
 import typer
 
 from annotator.errors import AnnotatorError
+
+if TYPE_CHECKING:
+    from annotator.config import PipelineConfig
+    from annotator.workdir import Workdir
 
 app = typer.Typer(
     name="annotate",
@@ -32,7 +36,7 @@ EpisodeOpt = Annotated[
 ]
 
 
-def _episodes(work: Path, only: list[str] | None) -> tuple[object, object, list[str]]:
+def _episodes(work: Path, only: list[str] | None) -> tuple[Workdir, PipelineConfig, list[str]]:
     from annotator.errors import WorkdirError
     from annotator.workdir import Workdir
 
@@ -54,10 +58,11 @@ def _run_episode_stage(stage: str, work: Path, only: list[str] | None, force: bo
     from annotator.stages.runner import run_stage
 
     wd, cfg, eps = _episodes(work, only)
-    for ep in progress(eps, desc=stage, unit="episode"):
-        res = run_stage(stage, ep, cfg, wd, force=force)  # type: ignore[arg-type]
-        state = "current, skipped" if res.skipped else "done"
-        typer.echo(f"{stage} {ep}: {state} {_summary(res.stats)}")
+    with wd.lock():
+        for ep in progress(eps, desc=stage, unit="episode"):
+            res = run_stage(stage, ep, cfg, wd, force=force)
+            state = "current, skipped" if res.skipped else "done"
+            typer.echo(f"{stage} {ep}: {state} {_summary(res.stats)}")
 
 
 def _summary(stats: dict[str, object]) -> str:
@@ -122,8 +127,10 @@ def ingest(
     from annotator.workdir import Workdir
 
     cfg = load_pipeline(pipeline)
-    for ep, stats in ingest_logs(logs, cfg, Workdir(work)):
-        typer.echo(f"ingest {ep}: {_summary(stats)}")
+    wd = Workdir(work)
+    with wd.lock():
+        for ep, stats in ingest_logs(logs, cfg, wd):
+            typer.echo(f"ingest {ep}: {_summary(stats)}")
 
 
 @app.command()
@@ -154,7 +161,8 @@ def shard(
     from annotator.shards.builder import build_shards
 
     wd, cfg, eps = _episodes(work, episode)
-    summary = build_shards(wd, cfg, eps, out)  # type: ignore[arg-type]
+    with wd.lock():
+        summary = build_shards(wd, cfg, eps, out)
     typer.echo(f"shard: {_summary(summary)}")
 
 
@@ -182,7 +190,7 @@ def calibrate(work: WorkOpt, episode: EpisodeOpt = None) -> None:
 
     wd, cfg, eps = _episodes(work, episode)
     for ep in eps:
-        typer.echo(calibration_report(wd, cfg, ep).render())  # type: ignore[arg-type]
+        typer.echo(calibration_report(wd, cfg, ep).render())
 
 
 @app.command()

@@ -7,6 +7,7 @@ W/episodes/<episode>/<stage>/...         a stage's outputs for one episode
 W/episodes/<episode>/<stage>/DONE.json   config hash, input hash, stats: written last
 W/status/<episode>.<stage>.failed.json   the one-line reason of the latest failure
 W/logs/<episode>.<stage>.log             what the stage printed for that episode
+W/annotate.lock                          held (flock) by the command writing the folder: pid, host, command
 ```
 A stage writes its whole output folder under a temporary name and renames it into place, so a
 crash leaves either the previous complete output or nothing; the marker is written after the rename.
@@ -19,6 +20,9 @@ import hashlib
 import json
 import os
 import shutil
+import socket
+import sys
+import time
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -31,6 +35,7 @@ from annotator.errors import WorkdirError
 STAGES = ("ingest", "align", "graph", "cot")
 DONE = "DONE.json"
 FAILED_SUFFIX = ".failed.json"  # W/status/<episode>.<stage>.failed.json
+LOCK = "annotate.lock"
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -127,6 +132,32 @@ def remove_stale_temporaries(folder: Path, prefix: str = ".") -> list[Path]:
                 break
     return removed
 
+def _holder_text(raw: str) -> str:
+    try:
+        h = json.loads(raw)
+        return f"pid {h['pid']} on {h['host']} ('{h['command']}', since {h['since']})"
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return "another process (it has not written its name yet)"
+
+
+def check_folder(path: Path, what: str) -> None:
+    """A folder we are to write: ``WorkdirError`` (one line, what to do) when it is a file, a symlink
+    loop, or under a file."""
+    import errno
+
+    p = Path(path)
+    try:
+        p.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        parent = next((a for a in p.absolute().parents if a.exists() or a.is_symlink()), None)
+        if parent is not None and not parent.is_dir():
+            raise WorkdirError(f"{what} {path}: {parent} is a file, not a folder; pass a folder path") from None
+        return
+    except OSError as err:  # ELOOP, EACCES ...
+        what_to_do = "fix or remove the link" if err.errno == errno.ELOOP else "pass a folder you can write"
+        raise WorkdirError(f"{what} {path}: {err.strerror}; {what_to_do}") from None
+    if not p.is_dir():
+        raise WorkdirError(f"{what} {path}: is a file, not a folder; pass a folder (or remove the file)")
 
 
 @dataclass(frozen=True)
@@ -164,6 +195,47 @@ class Workdir:
         if not self.episodes_dir.is_dir():
             return []
         return sorted(p.name for p in self.episodes_dir.iterdir() if (p / "ingest" / DONE).is_file())
+
+    # ----------------------------------------------------------------------------- the lock
+    @property
+    def lock_path(self) -> Path:
+        return self.root / LOCK
+
+    @contextlib.contextmanager
+    def lock(self, command: str = "", wait_s: float = 0.0) -> Iterator[None]:
+        """Hold the work folder's lock (``flock`` on ``W/annotate.lock``, released by the kernel when the
+        process dies) for a command that writes the folder; the lock file names the holder. Another
+        holder: wait up to ``wait_s`` seconds, then ``WorkdirError`` naming the lock and its holder."""
+        import fcntl
+
+        check_folder(self.root, "--work")
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = time.monotonic() + wait_s
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() >= deadline:
+                        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+                        raise WorkdirError(
+                            f"{self.lock_path}: the work folder is in use by {_holder_text(holder)}; wait for it "
+                            f"to finish, or use another --work"
+                        ) from None
+                    time.sleep(0.2)
+            command = command or " ".join(["annotate", *sys.argv[1:]])
+            info = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "command": command,
+                               "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (info + "\n").encode(), 0)
+            try:
+                yield
+            finally:
+                os.ftruncate(fd, 0)  # released: the file stays (removing it would race a waiter)
+        finally:
+            os.close(fd)
 
     # ----------------------------------------------------------------------------- pipeline
     def save_pipeline(self, cfg: PipelineConfig) -> None:

@@ -71,3 +71,32 @@ def wait_for(path: Path, proc: subprocess.Popen[str], timeout_s: float = 120.0) 
             proc.kill()
             raise AssertionError(f"{path} did not appear within {timeout_s} s")
         time.sleep(0.02)
+
+
+# The installed console script (the contract users call); the checkout's package first on the path.
+ANNOTATE = Path(sys.executable).with_name("annotate")
+
+
+def cli_env() -> dict[str, str]:
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": path}
+
+
+def annotate(*args: str | Path, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    """Run ``annotate ARGS`` (the console script) to completion."""
+    return subprocess.run([str(ANNOTATE), *map(str, args)], cwd=ROOT, env=cli_env(), text=True,
+                          capture_output=True, timeout=timeout, check=False)
+
+
+def start_annotate(*args: str | Path) -> subprocess.Popen[str]:
+    """Start ``annotate ARGS`` in its own process group (stdout and stderr together)."""
+    return subprocess.Popen([str(ANNOTATE), *map(str, args)], cwd=ROOT, env=cli_env(), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def error_line(res: subprocess.CompletedProcess[str], code: int = 2) -> str:
+    """The one stderr line of a refused command (exit ``code``, no traceback)."""
+    assert res.returncode == code, (res.returncode, res.stdout, res.stderr)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    return lines[0]

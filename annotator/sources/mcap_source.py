@@ -54,7 +54,7 @@ class McapSource(LogSource):
                     f"with 'mcap recover {self.path.name} -o fixed.mcap' and ingest that"
                 )
             self._fh.seek(0)
-            self._reader = make_reader(self._fh)
+            self._reader = make_reader(self._fh)  # type: ignore[arg-type]  # a file in all it uses
             self._summary = self._reader.get_summary()
         except LogError:
             self._fh.close()
