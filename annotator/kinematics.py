@@ -317,19 +317,16 @@ def check_robot_names(robot: Any, source: Path) -> None:
                 )
 
 
-def check_camera_frame(urdf: Path, tf_static: Sequence[dict[str, Any]], frame: str, key: str, log: Path) -> None:
-    """A camera's frame is a URDF link or hangs from one through ``tf_static``; else a GeometryError
-    (what the graph stage would find later, found at ingest)."""
+def check_camera_frame(urdf: Path, base_frame: str, tf_static: Sequence[dict[str, Any]], frame: str, key: str,
+                       log: Path) -> None:
+    """What ``resolve_mount`` will need, checked at ingest with the URDF read as XML only: ``frame``
+    walked up /tf_static (``walk_tf_static``) ends at a URDF link; else a GeometryError."""
     links, _ = urdf_names(urdf)
-    lookup = {str(r["child"]).lstrip("/"): str(r["parent"]).lstrip("/") for r in tf_static}
-    cur, seen = frame.lstrip("/"), set()
-    while cur not in links and cur in lookup and cur not in seen:
-        seen.add(cur)
-        cur = lookup[cur]
+    cur, _T, path = walk_tf_static(tf_static, frame, base_frame, str(log))
     if cur not in links:
+        how = "is neither in /tf_static nor" if len(path) == 1 else f"hangs in /tf_static from '{cur}', which is not"
         raise GeometryError(
-            f"{log}: {key} '{frame}' is neither a link of {urdf} nor mounted on one through /tf_static "
-            f"(the chain ends at '{cur}'); fix {key} or publish the camera's mount on /tf_static"
+            f"{log}: {key} '{frame}' {how} a link of {urdf}; fix {key} or publish the camera's mount on /tf_static"
         )
 
 

@@ -105,7 +105,7 @@ def test_the_same_bytes_with_a_new_mtime_are_reused_after_the_digest(plain_log: 
 def test_the_digest_comes_from_the_readers_own_reads(plain_log: Path, sim_log: Callable[..., Path],
                                                      tmp_path: Path) -> None:
     """MCAP: nearly every byte is hashed as the reader reads it; the digest equals a full read's."""
-    from annotator.episodes import EpisodePlan, episode_id
+    from annotator.episode_plan import EpisodePlan, episode_id
     from annotator.stages.ingest import ingest_one
 
     for log, share in ((plain_log, 0.9), (sim_log(), 0.7)):  # lost: a block at each chunk's end

@@ -378,7 +378,7 @@ def ingest_one(
             from annotator.kinematics import check_camera_frame
 
             g = cfg.graph.camera
-            check_camera_frame(cfg.robot.urdf, list(tf.values()), cfg.cameras[g].frame,
+            check_camera_frame(cfg.robot.urdf, cfg.robot.base_frame, list(tf.values()), cfg.cameras[g].frame,
                                f"[cameras.{g}] frame", log)
             records = src.metadata()
             if not md_topic and records.get("episode"):
