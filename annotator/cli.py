@@ -83,6 +83,9 @@ def sim(
 ) -> None:
     """Simulate teleoperation episodes of the two-arm robot and write real logs."""
     from annotator.sim.generate import SimOptions, simulate
+    from annotator.workdir import check_folder
+
+    check_folder(out, "--out")
 
     opts = SimOptions.parse(
         task=task, variant=variant, episodes=episodes, seconds=seconds, resolution=resolution,
@@ -326,8 +329,8 @@ def run(
     result = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=cast(Executor, executor), workers=workers,
                                      address=address, include_failed=not strict), cfg)
     typer.echo(result.render())
-    if not result.ok:
-        raise typer.Exit(2)
+    if result.exit_code:  # 2: episodes failed on their input; 1: on a bug (traceback in the stage's log)
+        raise typer.Exit(result.exit_code)
 
 
 @app.command()
@@ -385,8 +388,17 @@ def main() -> None:
         if isinstance(code, int) and code:
             sys.exit(code)
     except AnnotatorError as err:
-        typer.echo(f"error: {err}", err=True)
+        typer.echo(f"{err.label}: {err}", err=True)
         sys.exit(err.exit_code)
+    except OSError as err:  # the machine (a full disk, read-only, permissions): one line; else a bug
+        from annotator.errors import storage_error
+
+        user = storage_error(err)
+        if user is None:
+            traceback.print_exc()
+            sys.exit(1)
+        typer.echo(f"error: {user}", err=True)
+        sys.exit(user.exit_code)
     except (typer.Exit, SystemExit) as ex:
         code = getattr(ex, "exit_code", getattr(ex, "code", 0))
         sys.exit(code if isinstance(code, int) else 1)

@@ -30,6 +30,7 @@ import dataclasses
 import io
 import multiprocessing as mp
 import os
+import signal
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -39,8 +40,9 @@ from typing import Any, Literal, get_args
 
 from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, episode_id, plan_episodes
-from annotator.errors import AnnotatorError, ConfigError, MissingExtraError
-from annotator.workdir import STAGES, Workdir, remove_stale_temporaries
+from annotator.errors import AnnotatorError, ConfigError, Interrupted, MissingExtraError, WorkdirError, storage_error
+from annotator.processes import Stop, run_task, stop_on_signals, terminate_pool, worker_init
+from annotator.workdir import STAGES, Workdir, check_folder, remove_stale_temporaries
 
 Executor = Literal["local", "ray"]
 EXECUTORS: tuple[Executor, ...] = get_args(Executor)
@@ -90,6 +92,8 @@ class EpisodeOutcome:
     seconds: float = 0.0
     # stage -> wall seconds spent in it (skipped stages: the time to check the marker)
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    # The failure is a bug in the annotator (its traceback is in the stage's log), not bad input.
+    bug: bool = False
 
     @property
     def ok(self) -> bool:
@@ -105,6 +109,13 @@ class RunResult:
     @property
     def ok(self) -> bool:
         return all(o.ok for o in self.outcomes)
+
+    @property
+    def exit_code(self) -> int:
+        """0: every episode complete; 1: an episode failed on a bug; 2: episodes failed on their input."""
+        if any(o.bug for o in self.outcomes):
+            return 1
+        return 0 if self.ok else 2
 
     def counts(self) -> dict[str, dict[str, int]]:
         """stage -> {"done": n, "skipped": n, "failed": n}: what this run actually did."""
@@ -183,13 +194,17 @@ def process_episode(unit: EpisodePlan | Path, cfg: PipelineConfig, work_root: Pa
         return _failed(
             work, log, episode, stage, stages, str(err), f"{buf.getvalue()}error: {err}\n", t0, secs
         )
-    except Exception as err:  # a bug: keep the traceback in the log, the one line in the status
+    except Exception as err:  # a bug (or the machine: a full disk), the traceback in the log
+        user = storage_error(err) if isinstance(err, OSError) else None
+        if user is not None:
+            return _failed(work, log, episode, stage, stages, str(user),
+                           f"{buf.getvalue()}error: {user}\n{traceback.format_exc()}", t0, secs)
         reason = " ".join(
-            f"internal error in stage {stage}: {type(err).__name__}: {err} "
+            f"internal error (a bug) in stage {stage}: {type(err).__name__}: {err} "
             f"(see {work.log_path(episode, stage)})".split()
         )
         return _failed(
-            work, log, episode, stage, stages, reason, buf.getvalue() + traceback.format_exc(), t0, secs
+            work, log, episode, stage, stages, reason, buf.getvalue() + traceback.format_exc(), t0, secs, bug=True
         )
     return EpisodeOutcome(str(log), episode, stages, "", time.perf_counter() - t0, secs)
 
@@ -204,13 +219,14 @@ def _failed(
     text: str,
     t0: float,
     secs: dict[str, float],
+    bug: bool = False,
 ) -> EpisodeOutcome:
     stages[stage] = "failed"
     work.mark_failed(episode, stage, reason)
     work.write_log(episode, stage, text)
     for later in STAGES[STAGES.index(stage) + 1 :]:  # an older failure further on is moot now: pending
         work.clear_failed(episode, later)
-    return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0, secs)
+    return EpisodeOutcome(str(log), episode, stages, reason, time.perf_counter() - t0, secs, bug)
 
 
 # ----------------------------------------------------------------------------------- progress
@@ -284,8 +300,11 @@ def _run_local(
             on_done(fn(unit, cfg, opts.work))
         return
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=min(opts.workers, len(units)), mp_context=ctx) as pool:
-        futures = {pool.submit(fn, unit, cfg, opts.work): unit for unit in units}
+    # The workers die with the driver and leave Ctrl-C to it (annotator.processes).
+    pool = cf.ProcessPoolExecutor(max_workers=min(opts.workers, len(units)), mp_context=ctx,
+                                  initializer=worker_init, initargs=(os.getpid(),))
+    try:
+        futures = {pool.submit(run_task, fn, unit, cfg, opts.work): unit for unit in units}
         pending = set(futures)
         while pending:
             done, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
@@ -297,6 +316,10 @@ def _run_local(
                     on_done(
                         _infrastructure_failure(opts.work, futures[fut], f"its worker process died ({err})")
                     )
+    except BaseException:  # Ctrl-C, SIGTERM, an error: the workers stop now, not after the queue
+        terminate_pool(pool)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _infrastructure_failure(work_root: Path, unit: EpisodePlan | Path, why: str) -> EpisodeOutcome:
@@ -394,13 +417,42 @@ def _ray_is_initialized() -> bool:
 
 
 def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
-    """Run every log through the episode stages on the chosen executor, then shard."""
+    """Run every log through the episode stages on the chosen executor, then shard; the work folder
+    locked. SIGINT or SIGTERM stop the workers at once and raise ``Interrupted`` (nothing recorded as
+    failed; a rerun resumes)."""
     if not opts.logs:
         raise ConfigError("annotate run: no logs given; pass MCAP files, ROS 1 bags or ROS 2 bag folders")
-    t0 = time.perf_counter()
+    check_folder(opts.work, "--work")
+    check_output(Path(opts.out), Path(opts.work))
     # Absolute paths: Ray workers (possibly on other nodes) do not share the driver's working folder.
     opts = dataclasses.replace(opts, work=Path(opts.work).resolve(), out=Path(opts.out).resolve())
     work = Workdir(opts.work)
+    try:
+        with work.lock(), stop_on_signals():
+            return _run(opts, cfg, work)
+    except (KeyboardInterrupt, Stop) as err:
+        signum = err.signum if isinstance(err, Stop) else signal.SIGINT
+        raise Interrupted(
+            f"annotate run stopped by {signal.Signals(signum).name}: the workers were stopped and nothing is "
+            f"recorded as failed; run the same command again to resume (work folder {opts.work})",
+            signum,
+        ) from None
+
+
+def check_output(out: Path, work: Path) -> None:
+    """``--out`` before the run: a folder (or nothing yet) on a writable filesystem, not the work folder."""
+    check_folder(out, "--out")
+    o, w = out.resolve(), work.resolve()
+    if o == w or w in o.parents or o in w.parents:
+        raise WorkdirError(f"--out {out}: is, or overlaps, the work folder {work}; choose a separate folder")
+    where = next(p for p in (o, *o.parents) if p.exists())
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise WorkdirError(f"--out {out}: {where} is not writable (a read-only filesystem or no permission); "
+                           "choose a writable folder")
+
+
+def _run(opts: RunOptions, cfg: PipelineConfig, work: Workdir) -> RunResult:
+    t0 = time.perf_counter()
     work.save_pipeline(cfg)
     logs = sorted({Path(p).resolve() for p in opts.logs})
     units, unplannable = _plan_all(logs, cfg)
@@ -484,7 +536,8 @@ class _ShardFeed:
             if self.builder is None:
                 from annotator.shards.builder import ShardBuilder
 
-                remove_stale_temporaries(self.opts.out.parent, prefix=f".{self.opts.out.name}.")
+                for where in (self.opts.out.parent, self.opts.out):  # beside it, or inside a mount point
+                    remove_stale_temporaries(where, prefix=f".{self.opts.out.name}.")
                 self.builder = ShardBuilder(self.work, self.cfg, self.opts.out).__enter__()
             self.builder.add(episode)
         except BaseException as err:  # re-raised by finish(), in the calling thread

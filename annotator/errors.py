@@ -11,6 +11,8 @@ class AnnotatorError(Exception):
     """Root of every expected, user-facing error."""
 
     exit_code = 2
+    # The word the CLI prints before the message.
+    label = "error"
 
     def __init__(self, message: str) -> None:
         super().__init__(message)
@@ -79,3 +81,49 @@ class MissingExtraError(AnnotatorError):
 
 class ExportError(AnnotatorError):
     """A shard folder cannot be exported (or a LeRobot dataset read): missing, malformed, unsupported."""
+
+
+class StorageError(AnnotatorError):
+    """A folder or file we must write cannot be: full disk, read-only, no permission, a file where a
+    folder is expected, a symlink loop. The message names the path and says what to do."""
+
+
+class Interrupted(AnnotatorError):
+    """The run was stopped by SIGINT (Ctrl-C) or SIGTERM; nothing is recorded as failed."""
+
+    label = "interrupted"
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.exit_code = 128 + signum
+
+
+# errno -> what to do, for the OSErrors the user's machine causes (anything else stays a bug).
+_STORAGE_HINTS = {
+    "ENOSPC": "the disk is full; free space or choose a folder on another disk",
+    "EDQUOT": "the disk quota is exceeded; free space or choose a folder on another disk",
+    "EROFS": "the filesystem is read-only; choose a writable folder",
+    "EACCES": "permission denied; fix the folder's permissions or choose another folder",
+    "EPERM": "operation not permitted; fix the folder's permissions or choose another folder",
+    "ENOTDIR": "a part of the path is a file, not a folder; choose another path",
+    "EISDIR": "is a folder where a file is expected; choose another path",
+    "ELOOP": "a symlink loop; fix or remove the link",
+    "ENAMETOOLONG": "the path is too long; choose a shorter one",
+    "EBUSY": "the path is in use (a mount point?); choose another path",
+    "EXDEV": "a rename across filesystems; keep the folder and its parent on one filesystem",
+    "EIO": "an I/O error from the disk; check the disk",
+}
+
+
+def storage_error(err: OSError) -> StorageError | None:
+    """The one-line user error of an OSError caused by the machine (disk, permissions, paths), else None."""
+    import errno
+
+    name = errno.errorcode.get(err.errno or -1, "")
+    hint = _STORAGE_HINTS.get(name)
+    if hint is None:
+        return None
+    where = err.filename if err.filename is not None else "a file"
+    if err.filename2 is not None:
+        where = f"{err.filename} -> {err.filename2}"
+    return StorageError(f"{where}: {err.strerror or name}: {hint}")

@@ -42,11 +42,15 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, a signal: no temporary left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def dumps_json(obj: Any) -> bytes:
@@ -77,22 +81,39 @@ def file_hash(path: Path) -> str:
 
 @contextlib.contextmanager
 def atomic_dir(final: Path) -> Iterator[Path]:
-    """Yield an empty temporary sibling of ``final``; when the block succeeds it replaces ``final``
-    with two renames, and when it fails it is removed. A crash leaves the old folder or nothing."""
+    """Yield an empty temporary folder; when the block succeeds it replaces ``final``, and when it (or
+    the replacing) fails it is removed. Usually a sibling, ``final`` replaced with two renames (a crash
+    leaves the old folder or nothing). A ``final`` that is a mount point (a Docker volume) cannot be
+    renamed: the temporary is made inside it, and its contents are replaced, entry by entry with renames
+    (a crash leaves hidden ``.tmp-<pid>`` / ``.old-<pid>`` entries, removed by the next run)."""
+    check_folder(final, "output folder")
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    mount = os.path.ismount(final)
+    where = final if mount else final.parent
+    tmp = where / f".{final.name}.tmp-{os.getpid()}"
+    old = where / f".{final.name}.old-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
         yield tmp
+        if mount:
+            old.mkdir()
+            for entry in sorted(final.iterdir()):
+                if entry not in (tmp, old):
+                    os.replace(entry, old / entry.name)
+            for entry in sorted(tmp.iterdir()):
+                os.replace(entry, final / entry.name)
+            tmp.rmdir()
+        else:
+            if final.exists():
+                os.replace(final, old)
+            os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old.exists() and not mount and not final.exists():  # put the previous output back
+            os.replace(old, final)
         raise
-    old = final.with_name(f".{final.name}.old-{os.getpid()}")
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
     shutil.rmtree(old, ignore_errors=True)
 
 
