@@ -163,6 +163,9 @@ def shard(
     """Join frames, graphs and CoT into Parquet shards with meta/ (info, episodes, stats, split)."""
     from annotator.shards.builder import build_shards
 
+    from annotator.workdir import check_folder
+
+    check_folder(out, "--out")
     wd, cfg, eps = _episodes(work, episode)
     with wd.lock():
         summary = build_shards(wd, cfg, eps, out)

@@ -441,7 +441,10 @@ def run_pipeline(opts: RunOptions, cfg: PipelineConfig) -> RunResult:
 
 def check_output(out: Path, work: Path) -> None:
     """``--out`` before the run: a folder (or nothing yet) on a writable filesystem, not the work folder."""
+    from annotator.shards.builder import check_out_folder
+
     check_folder(out, "--out")
+    check_out_folder(out)
     o, w = out.resolve(), work.resolve()
     if o == w or w in o.parents or o in w.parents:
         raise WorkdirError(f"--out {out}: is, or overlaps, the work folder {work}; choose a separate folder")

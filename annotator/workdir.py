@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
 import socket
 import sys
@@ -88,7 +89,7 @@ def atomic_dir(final: Path) -> Iterator[Path]:
     (a crash leaves hidden ``.tmp-<pid>`` / ``.old-<pid>`` entries, removed by the next run)."""
     check_folder(final, "output folder")
     final.parent.mkdir(parents=True, exist_ok=True)
-    mount = os.path.ismount(final)
+    mount = is_mount_point(final)
     where = final if mount else final.parent
     tmp = where / f".{final.name}.tmp-{os.getpid()}"
     old = where / f".{final.name}.old-{os.getpid()}"
@@ -115,6 +116,27 @@ def atomic_dir(final: Path) -> Iterator[Path]:
             os.replace(old, final)
         raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+def is_mount_point(path: Path) -> bool:
+    """Whether ``path`` is a mount point (another device, or, for a bind mount of a folder of the same
+    filesystem, listed in /proc/self/mountinfo)."""
+    if not path.is_dir():
+        return False
+    if os.path.ismount(path):
+        return True
+    try:
+        lines = Path("/proc/self/mountinfo").read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return False
+    real = os.path.realpath(path)
+    for line in lines:
+        fields = line.split()
+        if len(fields) > 4:
+            point = re.sub(r"\\([0-7]{3})", lambda m: chr(int(m.group(1), 8)), fields[4])
+            if point == real:
+                return True
+    return False
 
 
 def _pid_alive(pid: int) -> bool:

@@ -18,6 +18,12 @@ from annotator.shards.rows import episode_tables, instruction
 from annotator.workdir import STAGES, Workdir, atomic_dir, read_json
 
 
+def check_out_folder(out: Path) -> None:
+    """A shard folder may replace nothing but an empty folder or an older shard folder (never a user's files)."""
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "meta" / "info.json").is_file())):
+        raise WorkdirError(f"{out}: exists and is not a shard folder; choose another --out or remove it")
+
+
 class ShardBuilder:
     """Writes a shard folder one episode at a time, in the order the episodes are added.
 
@@ -32,10 +38,7 @@ class ShardBuilder:
 
     def __init__(self, work: Workdir, cfg: PipelineConfig, out: Path) -> None:
         self.work, self.cfg, self.out = work, cfg, Path(out)
-        if self.out.exists() and (
-            not self.out.is_dir() or (any(self.out.iterdir()) and not (self.out / "meta" / "info.json").is_file())
-        ):
-            raise WorkdirError(f"{self.out}: exists and is not a shard folder; choose another --out or remove it")
+        check_out_folder(self.out)
         self.pipeline_hash = cfg.hash()
         self.cameras: list[CameraPlan] | None = None
         self.schema: pa.Schema | None = None
