@@ -92,6 +92,11 @@ def test_read_only_out_is_refused_before_the_run(work: Path, tmp_path: Path, mou
     assert not (tmp_path / "W2" / "episodes").exists()  # refused before any work
     line = error_line(annotate("shard", "--work", work, "--out", ro / "S"))
     assert "Read-only file system" in line and str(ro) in line, line
+    for args in (("run", sim_log(), "--pipeline", PIPELINE, "--work", ro / "W", "--out", tmp_path / "S3"),
+                 ("ingest", sim_log(), "--pipeline", PIPELINE, "--work", ro / "W")):
+        line = error_line(annotate(*args))
+        assert f"{ro / 'W'}: Read-only file system: the filesystem is read-only; choose a writable folder" in line
+    assert not (tmp_path / "S3").exists()
 
 
 def test_injected_enospc_in_a_single_stage_and_in_run(work: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
