@@ -162,7 +162,6 @@ def shard(
 ) -> None:
     """Join frames, graphs and CoT into Parquet shards with meta/ (info, episodes, stats, split)."""
     from annotator.shards.builder import build_shards
-
     from annotator.workdir import check_folder
 
     check_folder(out, "--out")
