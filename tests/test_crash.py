@@ -36,7 +36,8 @@ class KilledMidWrite(pq.ParquetWriter):
     def write_table(self, table, row_group_size=None):
         super().write_table(table, row_group_size=row_group_size)
         if "shard-" in Path(self.path).name:
-            Path(signal_file).write_text(self.path)
+            Path(signal_file + ".part").write_text(self.path)
+            Path(signal_file + ".part").rename(signal_file)  # whole, never seen empty
             time.sleep(600)
 
 pq.ParquetWriter = KilledMidWrite

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from _synthetic import stub_urdf
 
 from annotator.config import load_pipeline
 from annotator.sources import open_log
@@ -201,7 +202,11 @@ camera = "cam"
 
 
 def test_ingest_the_rerun_mcap(tmp_path: Path) -> None:
-    urdf = REALDATA / "robots" / "interbotix_xsarm" / "wx200.urdf"
+    # The log's joints ("shoulder_joint", ...) are no real robot's: a stand-in URDF names them (the
+    # loader checks every [robot] name against the URDF).
+    urdf = tmp_path / "rerun_arm.urdf"
+    urdf.write_text(stub_urdf(["shoulder_joint", "elbow_joint", "wrist_joint", "gripper_joint"],
+                              end_effectors=("gripper_link",), name="rerun_arm"))
     toml = tmp_path / "rerun.toml"
     toml.write_text(RERUN_PIPELINE.format(urdf=urdf))
     cfg = load_pipeline(toml)
