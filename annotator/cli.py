@@ -1,7 +1,10 @@
 """The ``annotate`` command line: one thin function per verb over typed functions.
 
-Errors a user can cause (``AnnotatorError``) print one line and exit 2; anything else is a bug,
-printed with its traceback, exit 1. Heavy modules are imported inside the verbs that need them.
+Errors a user can cause (``AnnotatorError``) and faults of the machine (``errors.storage_error``: a full
+disk, read-only, permissions, a file where a folder is expected) print one line and exit 2; an
+interrupted ``run`` prints one line and exits 130 (SIGINT) or 143 (SIGTERM); anything else is a bug,
+printed with its traceback, exit 1 (docs/errors.md). Heavy modules are imported inside the verbs that
+need them.
 """
 
 from __future__ import annotations
