@@ -41,6 +41,9 @@ def annotate_with_bug(tmp_path: Path, *args: str | Path) -> subprocess.Completed
 def work(staged_work: Callable[..., Path], tmp_path: Path) -> Path:
     w = tmp_path / "W"
     shutil.copytree(staged_work("ingest"), w)
+    for stage in ("align", "graph", "cot"):  # the shared staged folder may hold later stages: drop them
+        for d in (w / "episodes").glob(f"*/{stage}"):
+            shutil.rmtree(d)
     return w
 
 
