@@ -46,47 +46,29 @@ class FileDigest:
         self.size = size
         self.nblocks = (size + BLOCK - 1) // BLOCK
         self.done: dict[int, bytes] = {}
-        self._partial: dict[int, tuple[bytearray, list[list[int]]]] = {}
         self.bytes_fed = 0  # bytes hashed from the reader's own reads (the rest is read at the end)
 
     def _block_len(self, i: int) -> int:
         return min(BLOCK, self.size - i * BLOCK)
 
     def feed(self, offset: int, data: bytes | bytearray | memoryview) -> None:
-        if not data or offset >= self.size:
+        """Hash the whole blocks inside ``data`` (read at ``offset``); the partly covered blocks at its
+        edges are left to ``hexdigest`` (buffering them costs more than reading them again)."""
+        n = len(data)
+        if n < BLOCK or offset >= self.size:
             return
-        view = memoryview(data)[: max(0, self.size - offset)]
-        end = offset + len(view)
-        i = offset // BLOCK
-        while i * BLOCK < end:
+        view = memoryview(data)
+        i = -(-offset // BLOCK)  # the first block that starts inside the read
+        end = min(offset + n, self.size)
+        while i < self.nblocks:
+            lo = i * BLOCK
+            hi = lo + self._block_len(i)
+            if hi > end:
+                break
             if i not in self.done:
-                lo, hi = i * BLOCK, i * BLOCK + self._block_len(i)
-                a, b = max(lo, offset), min(hi, end)
-                piece = view[a - offset : b - offset]
-                if a == lo and b == hi:
-                    self.done[i] = hashlib.sha256(piece).digest()
-                    self.bytes_fed += len(piece)
-                    self._partial.pop(i, None)
-                else:
-                    self._put(i, a - lo, piece)
+                self.done[i] = hashlib.sha256(view[lo - offset : hi - offset]).digest()
+                self.bytes_fed += hi - lo
             i += 1
-
-    def _put(self, i: int, at: int, piece: memoryview) -> None:
-        buf, spans = self._partial.setdefault(i, (bytearray(self._block_len(i)), []))
-        buf[at : at + len(piece)] = piece
-        spans.append([at, at + len(piece)])
-        spans.sort()
-        merged: list[list[int]] = []
-        for s in spans:
-            if merged and s[0] <= merged[-1][1]:
-                merged[-1][1] = max(merged[-1][1], s[1])
-            else:
-                merged.append(s)
-        spans[:] = merged
-        if merged == [[0, len(buf)]]:
-            self.done[i] = hashlib.sha256(buf).digest()
-            self.bytes_fed += len(buf)
-            del self._partial[i]
 
     def hexdigest(self) -> str:
         missing = [i for i in range(self.nblocks) if i not in self.done]
@@ -95,7 +77,6 @@ class FileDigest:
                 for i in missing:
                     fh.seek(i * BLOCK)
                     self.done[i] = hashlib.sha256(fh.read(self._block_len(i))).digest()
-        self._partial.clear()
         h = hashlib.sha256(f"{self.size}\n".encode())
         for i in range(self.nblocks):
             h.update(self.done[i])
@@ -133,18 +114,15 @@ class DigestingFile:
         self._digest = digest
 
     def read(self, n: int = -1) -> bytes:
+        if self._digest is None or 0 <= n < BLOCK:  # small reads (record headers): left to the end
+            return self._fh.read(n)
         pos = self._fh.tell()
         data = self._fh.read(n)
-        if self._digest is not None:
-            self._digest.feed(pos, data)
+        self._digest.feed(pos, data)
         return data
 
     def readline(self, limit: int = -1) -> bytes:
-        pos = self._fh.tell()
-        data = self._fh.readline(limit)
-        if self._digest is not None:
-            self._digest.feed(pos, data)
-        return data
+        return self._fh.readline(limit)  # a header line: left to the end
 
     def readinto(self, b: Any) -> int:
         pos = self._fh.tell()
