@@ -13,6 +13,7 @@ import subprocess
 import sys
 import tomllib
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -173,3 +174,25 @@ def test_cli_nan_key_exits_2_and_writes_no_work_folder(tmp_path: Path) -> None:
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "[align] state_max_gap_ms: expected a finite number" in lines[0], lines
     assert not (tmp_path / "w").exists()
+
+
+def test_graph_camera_frame_unknown_to_urdf_and_tf_static_fails_at_ingest(
+    sim_log: Callable[..., Path], tmp_path: Path
+) -> None:
+    """Found when ingest opens the log (from its /tf_static, before the payloads are read), not at the
+    graph stage; nothing is written for the episode."""
+    from annotator.errors import GeometryError
+    from annotator.stages.ingest import ingest_logs
+    from annotator.workdir import Workdir
+
+    from annotator.config import load_pipeline
+
+    toml = tmp_path / "p.toml"
+    toml.write_text(pipeline_text().replace('frame = "head_camera_optical_frame"', 'frame = "head_camera_optical_frmae"'))
+    cfg = load_pipeline(toml)
+    work = tmp_path / "W"
+    with pytest.raises(GeometryError) as err:
+        list(ingest_logs([sim_log(seconds=1.0)], cfg, Workdir(work)))
+    msg = str(err.value)
+    assert "[cameras.head] frame 'head_camera_optical_frmae' is neither in /tf_static nor a link" in msg, msg
+    assert not list(work.rglob("*.parquet")) and not list(work.rglob(".*tmp-*"))

@@ -288,6 +288,7 @@ def ingest_one(
             _check_topic(log, cfg, topics, md_topic, "[streams] metadata", STRING_TYPES)
         else:
             md_topic = ""
+        _check_graph_camera_mount(src, cfg, tf_topic, log)
 
         by_topic: dict[str, list[StreamWriter]] = {}
         tf: dict[tuple[str, str], dict[str, Any]] = {}
@@ -373,13 +374,6 @@ def ingest_one(
                     "frame_id": cam.frame,
                     "source": "config",
                 }
-
-            # the graph camera's mount, found now rather than after align (the graph stage needs it)
-            from annotator.kinematics import check_camera_frame
-
-            g = cfg.graph.camera
-            check_camera_frame(cfg.robot.urdf, cfg.robot.base_frame, list(tf.values()), cfg.cameras[g].frame,
-                               f"[cameras.{g}] frame", log)
             records = src.metadata()
             if not md_topic and records.get("episode"):
                 sim = _metadata_from_record(records["episode"], f"{log}: MCAP metadata 'episode'")
@@ -410,6 +404,19 @@ def ingest_one(
         if src.trimmed:
             stats["trimmed_messages"] = dict(sorted(src.trimmed.items()))
         return stats
+
+
+def _check_graph_camera_mount(src: Any, cfg: PipelineConfig, tf_topic: str, log: Path) -> None:
+    """Before the payloads are read: the graph camera's frame is a URDF link or mounted on one through
+    the log's /tf_static (what the graph stage needs; a mistake found in a second, not after align)."""
+    from annotator.kinematics import check_camera_frame, urdf_names
+
+    g = cfg.graph.camera
+    frame = cfg.cameras[g].frame
+    if frame.lstrip("/") in urdf_names(cfg.robot.urdf)[0]:
+        return
+    tf = [tr for m in (src.messages([tf_topic]) if tf_topic else ()) for tr in tf_records(m.msg)]
+    check_camera_frame(cfg.robot.urdf, cfg.robot.base_frame, tf, frame, f"[cameras.{g}] frame", log)
 
 
 def _log_size(log: Path) -> int:
