@@ -181,11 +181,10 @@ def test_graph_camera_frame_unknown_to_urdf_and_tf_static_fails_at_ingest(
 ) -> None:
     """Found when ingest opens the log (from its /tf_static, before the payloads are read), not at the
     graph stage; nothing is written for the episode."""
+    from annotator.config import load_pipeline
     from annotator.errors import GeometryError
     from annotator.stages.ingest import ingest_logs
     from annotator.workdir import Workdir
-
-    from annotator.config import load_pipeline
 
     toml = tmp_path / "p.toml"
     toml.write_text(pipeline_text().replace('frame = "head_camera_optical_frame"', 'frame = "head_camera_optical_frmae"'))
