@@ -444,10 +444,10 @@ def check_output(out: Path, work: Path) -> None:
     from annotator.shards.builder import check_out_folder
 
     check_folder(out, "--out")
-    check_out_folder(out)
     o, w = out.resolve(), work.resolve()
     if o == w or w in o.parents or o in w.parents:
         raise WorkdirError(f"--out {out}: is, or overlaps, the work folder {work}; choose a separate folder")
+    check_out_folder(out)
     where = next(p for p in (o, *o.parents) if p.exists())
     if not os.access(where, os.W_OK | os.X_OK):
         raise WorkdirError(f"--out {out}: {where} is not writable (a read-only filesystem or no permission); "

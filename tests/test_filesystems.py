@@ -156,3 +156,11 @@ def test_symlink_loops(work: Path, tmp_path: Path) -> None:
     assert f"--out {loop}: Too many levels of symbolic links; fix or remove the link" in line, line
     line = error_line(annotate("align", "--work", loop))
     assert str(loop) in line, line
+
+
+def test_out_that_overlaps_the_work_folder_is_refused_before_the_run(work: Path, sim_log: Callable[..., Path]) -> None:
+    before = sorted(str(p) for p in work.rglob("*"))
+    for out in (work, work / "shards", work.parent):
+        line = error_line(annotate("run", sim_log(), "--pipeline", PIPELINE, "--work", work, "--out", out))
+        assert f"--out {out}: is, or overlaps, the work folder" in line, line
+    assert sorted(str(p) for p in work.rglob("*")) == before
