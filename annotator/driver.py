@@ -40,7 +40,14 @@ from typing import Any, Literal, get_args
 
 from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, episode_id, plan_episodes
-from annotator.errors import AnnotatorError, ConfigError, Interrupted, MissingExtraError, WorkdirError, storage_error
+from annotator.errors import (
+    AnnotatorError,
+    ConfigError,
+    Interrupted,
+    MissingExtraError,
+    WorkdirError,
+    storage_error,
+)
 from annotator.processes import Stop, run_task, stop_on_signals, terminate_pool, worker_init
 from annotator.workdir import STAGES, Workdir, check_folder, remove_stale_temporaries
 

@@ -272,29 +272,12 @@ class RobotModel:
         return self.link_poses(q, links)[..., :3, 3]
 
 
-def urdf_names(urdf: Path, where: str = "[robot] urdf") -> tuple[set[str], dict[str, str]]:
-    """The link names and ``{joint: type}`` of a URDF, read as XML only (no torch: fast, for checks)."""
-    import xml.etree.ElementTree as ET
-
-    try:
-        root = ET.parse(urdf).getroot()
-    except (ET.ParseError, OSError) as err:
-        raise RobotModelError(f"{where}: {urdf} cannot be parsed ({err}); fix the file") from err
-
-    def local(tag: str) -> str:
-        return tag.rsplit("}", 1)[-1]
-
-    if local(root.tag) != "robot":
-        raise RobotModelError(f"{where}: {urdf} is XML but not a URDF (root <{local(root.tag)}>); fix [robot] urdf")
-    links = {str(e.get("name")) for e in root if local(e.tag) == "link"}
-    joints = {str(e.get("name")): str(e.get("type")) for e in root if local(e.tag) == "joint"}
-    return links, joints
-
-
 def check_robot_names(robot: Any, source: Path) -> None:
     """When a pipeline is loaded: the URDF parses and holds every name ``[robot]`` uses, the joints
     (movable), graph joints, base frame and end effectors. (Camera frames may hang from a URDF link
     through the log's /tf_static: ``check_camera_frame`` at ingest.)"""
+    from annotator.urdf import urdf_names
+
     urdf = Path(robot.urdf)
     links, joints = urdf_names(urdf, f"{source}: [robot] urdf")
 
@@ -321,6 +304,8 @@ def check_camera_frame(urdf: Path, base_frame: str, tf_static: Sequence[dict[str
                        log: Path) -> None:
     """What ``resolve_mount`` will need, checked at ingest with the URDF read as XML only: ``frame``
     walked up /tf_static (``walk_tf_static``) ends at a URDF link; else a GeometryError."""
+    from annotator.urdf import urdf_names
+
     links, _ = urdf_names(urdf)
     cur, _T, path = walk_tf_static(tf_static, frame, base_frame, str(log))
     if cur not in links:

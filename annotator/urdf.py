@@ -39,6 +39,24 @@ def kinematic_xml(text: str, urdf: Path) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def urdf_names(urdf: Path, where: str = "") -> tuple[set[str], dict[str, str]]:
+    """The link names and ``{joint: type}`` of a URDF, checked as ROS checks it (``kinematic_xml``);
+    XML only, no torch: what a pipeline's names are checked against when it is loaded. ``where`` (e.g.
+    ``pipeline.toml: [robot] urdf``) prefixes any error."""
+    try:
+        text = Path(urdf).read_text(encoding="utf-8")
+        root = ET.fromstring(kinematic_xml(text, Path(urdf)))
+    except (OSError, UnicodeDecodeError) as err:
+        raise RobotModelError(f"{where + ': ' if where else ''}{urdf}: cannot be read ({err}); fix [robot] urdf") from err
+    except RobotModelError as err:
+        if not where:
+            raise
+        raise RobotModelError(f"{where}: {err}") from err
+    links = {str(e.get("name", "")).strip() for e in root.findall("link")}
+    joints = {str(e.get("name", "")).strip(): str(e.get("type", "")) for e in root.findall("joint")}
+    return links, joints
+
+
 def check_tree(robot: ET.Element, urdf: Path) -> None:
     """RobotModelError naming the first fault urdfdom refuses: unnamed or duplicate links, joints
     without a known type, parent or child, joints between unknown links, a link with two parents, and

@@ -157,7 +157,7 @@ def test_a_fixed_joint_and_a_broken_urdf_are_refused_at_load(tmp_path: Path) -> 
         load(edited("robot", "joints", [*BASE["robot"]["joints"], name]), tmp_path)
     broken = tmp_path / "broken.urdf"
     broken.write_text(urdf.read_text()[:500])
-    with pytest.raises(RobotModelError, match=r"\[robot\] urdf: .*broken.urdf cannot be parsed"):
+    with pytest.raises(RobotModelError, match=r"\[robot\] urdf: .*broken.urdf: not well-formed XML at line"):
         load(edited("robot", "urdf", str(broken)), tmp_path)
 
 

@@ -409,7 +409,8 @@ def ingest_one(
 def _check_graph_camera_mount(src: Any, cfg: PipelineConfig, tf_topic: str, log: Path) -> None:
     """Before the payloads are read: the graph camera's frame is a URDF link or mounted on one through
     the log's /tf_static (what the graph stage needs; a mistake found in a second, not after align)."""
-    from annotator.kinematics import check_camera_frame, urdf_names
+    from annotator.kinematics import check_camera_frame
+    from annotator.urdf import urdf_names
 
     g = cfg.graph.camera
     frame = cfg.cameras[g].frame
