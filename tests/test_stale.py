@@ -147,3 +147,26 @@ def test_block_digest_is_independent_of_the_read_order(tmp_path: Path) -> None:
         fd.feed(len(data) - 5, data[-5:] + b"beyond the end is ignored")
         assert fd.hexdigest() == want
     assert want != FileDigest(f, len(data) - 1).hexdigest()
+
+
+def test_episodes_of_one_log_share_one_digest(plain_log: Path, tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A split log or a LeRobot dataset is several episodes of one log: its content is hashed once, not
+    once per episode (the digest is kept beside the work folder's markers while the log's stat holds)."""
+    import annotator.stages.ingest as ingest_mod
+    from annotator.episode_plan import EpisodePlan
+
+    made: list[Path] = []
+
+    class Counting(LogDigest):
+        def __init__(self, log: Path) -> None:
+            made.append(log)
+            super().__init__(log)
+
+    monkeypatch.setattr(ingest_mod, "LogDigest", Counting)
+    work = Workdir(tmp_path / "W")
+    plans = [EpisodePlan(plain_log, "first"), EpisodePlan(plain_log, "second")]
+    list(ingest_logs(plans, load_pipeline(PIPELINE), work))
+    assert made == [plain_log]
+    a, b = recorded_source(work, "first"), recorded_source(work, "second")
+    assert a is not None and a == b and a.digest == content_digest(plain_log)

@@ -24,6 +24,7 @@ that reads the log again.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -37,7 +38,7 @@ from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.ingest_streams import StreamPlan, StreamWriter, msg_field
-from annotator.sources.digest import LogDigest, LogIdentity, check_unchanged
+from annotator.sources.digest import LogDigest, LogIdentity, check_unchanged, stat_identity
 from annotator.workdir import Workdir, atomic_write_json
 
 STAGE = "ingest"
@@ -61,6 +62,28 @@ def recorded_source(work: Workdir, episode: str) -> LogIdentity | None:
 def check_log(work: Workdir, episode: str, log: Path) -> None:
     """For a stage that reads the log again: ``LogError`` unless ``log`` is the content ingest read."""
     check_unchanged(Path(log), recorded_source(work, episode), episode)
+
+
+def _digest_cache(work: Workdir, log: Path) -> Path:
+    key = hashlib.sha256(str(Path(log).resolve()).encode()).hexdigest()[:16]
+    return work.root / "cache" / "digests" / f"{key}.json"
+
+
+def _digest_of_the_same_log(work: Workdir, log: Path) -> LogIdentity | None:
+    """The identity another episode of ``log`` (a split log, a LeRobot dataset) recorded, while the log's
+    sizes and mtimes are the same (the fast path's trust): one full read per log, not per episode."""
+    path = _digest_cache(work, log)
+    if not path.is_file():
+        return None
+    try:
+        rec = LogIdentity.from_json(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return rec if rec is not None and rec.files == stat_identity(log) else None
+
+
+def _remember_digest(work: Workdir, log: Path, source: LogIdentity) -> None:
+    atomic_write_json(_digest_cache(work, log), source.to_json())
 
 
 def _is_current(work: Workdir, episode: str, config_hash: str, window: str, log: Path) -> bool:
@@ -235,9 +258,14 @@ def ingest_logs(
                 rec = work.done_record(ep, STAGE) or {}
                 yield ep, {**rec.get("stats", {}), "skipped": True}
                 continue
-            digest = LogDigest(log)  # fed by the reader's own reads; the rest read at the end
-            stats = ingest_one(plan, cfg, work, digest)
-            source = LogIdentity(digest.hexdigest(), digest.identity)
+            source = _digest_of_the_same_log(work, log)  # another episode of this log computed it
+            if source is None:
+                digest = LogDigest(log)  # fed by the reader's own reads; the rest read at the end
+                stats = ingest_one(plan, cfg, work, digest)
+                source = LogIdentity(digest.hexdigest(), digest.identity)
+                _remember_digest(work, log, source)
+            else:
+                stats = ingest_one(plan, cfg, work)
             work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=source.digest + window, stats=stats,
                            source=source.to_json())
             yield ep, {**stats, "skipped": False}
