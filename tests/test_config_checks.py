@@ -21,6 +21,7 @@ import pytest
 from conftest import ROOT, pipeline_for, pipeline_text
 
 from annotator import config as c
+from annotator import config_checks as checks
 from annotator.config import pipeline_from_dict
 from annotator.errors import ConfigError, RobotModelError
 
@@ -59,7 +60,7 @@ INT_KEYS = [(s, k) for s, cls in SECTIONS.items() for k in _fields(cls, int)]
 
 def test_the_catalogue_covers_every_numeric_key() -> None:
     assert len(FLOAT_KEYS) >= 15 and ("shard", "val_fraction") in FLOAT_KEYS and ("shard", "zstd_level") in INT_KEYS
-    ranged = {(s, k) for s, k, *_ in c._RANGES} | {("cameras.head", "depth_scale")}
+    ranged = {(s, k) for s, k, *_ in checks.RANGES} | {("cameras.head", "depth_scale")}
     seeds = {("graph.noise", "seed"), ("cot", "seed")}  # any integer seeds the noise / phrasing
     missing = (set(FLOAT_KEYS) | set(INT_KEYS)) - seeds - ranged
     assert not missing, f"numeric keys without a range check: {missing}"
@@ -113,7 +114,7 @@ def test_the_edges_of_the_ranges_are_accepted(section: str, key: str, value: Any
 def test_zstd_range_is_pyarrows() -> None:
     import pyarrow as pa
 
-    assert c.ZSTD_LEVELS == (pa.Codec.minimum_compression_level("zstd"), pa.Codec.maximum_compression_level("zstd"))
+    assert checks.ZSTD_LEVELS == (pa.Codec.minimum_compression_level("zstd"), pa.Codec.maximum_compression_level("zstd"))
 
 
 @pytest.mark.parametrize(("section", "key", "value"), [
