@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from annotator.errors import SchemaError
-from annotator.workdir import Workdir, read_json
+from annotator.workdir import DONE, Workdir, read_json
 
 if TYPE_CHECKING:
     import numpy as np
@@ -136,7 +136,8 @@ def stream_topic(cfg: Any, stream: str) -> str:
 
 def open_log_payloads(ingest_dir: Path, cfg: Any, wanted: dict[str, np.ndarray]) -> LogPayloads:
     """``LogPayloads`` of the episode whose ingest output is ``ingest_dir``, for the rows ``wanted`` of its
-    image streams (the log and its fingerprint from ``metadata.json``; checked here)."""
+    image streams (the log and its fingerprint from ``metadata.json``, its identity from the ingest marker;
+    checked here)."""
     from annotator.errors import WorkdirError
     from annotator.sources.payloads import LogPayloads, StreamIndex
 
@@ -147,7 +148,9 @@ def open_log_payloads(ingest_dir: Path, cfg: Any, wanted: dict[str, np.ndarray])
     indexes = [
         StreamIndex.read(ingest_dir / STREAMS_DIR / f"{s}.parquet", s, stream_topic(cfg, s)) for s in wanted
     ]
-    return LogPayloads(Path(md["source_log"]), indexes, wanted, md.get(SOURCE_FINGERPRINT_KEY))
+    done = read_optional_json(ingest_dir / DONE, {})  # the marker's log identity (sources.digest)
+    return LogPayloads(Path(md["source_log"]), indexes, wanted, md.get(SOURCE_FINGERPRINT_KEY),
+                       identity=done.get("source") if isinstance(done, dict) else None)
 
 
 def payload_values(ingest_dir: Path, cfg: Any, stream: str, data: Any, rows: np.ndarray) -> list[Any]:

@@ -1,7 +1,10 @@
 """The ``annotate`` command line: one thin function per verb over typed functions.
 
-Errors a user can cause (``AnnotatorError``) print one line and exit 2; anything else is a bug,
-printed with its traceback, exit 1. Heavy modules are imported inside the verbs that need them.
+Errors a user can cause (``AnnotatorError``) and faults of the machine (``errors.storage_error``: a full
+disk, read-only, permissions, a file where a folder is expected) print one line and exit 2; an
+interrupted ``run`` prints one line and exits 130 (SIGINT) or 143 (SIGTERM); anything else is a bug,
+printed with its traceback, exit 1 (docs/errors.md). Heavy modules are imported inside the verbs that
+need them.
 """
 
 from __future__ import annotations
@@ -11,11 +14,15 @@ import sys
 import traceback
 from pathlib import Path
 from types import ModuleType
-from typing import Annotated, cast
+from typing import TYPE_CHECKING, Annotated, cast
 
 import typer
 
 from annotator.errors import AnnotatorError
+
+if TYPE_CHECKING:
+    from annotator.config import PipelineConfig
+    from annotator.workdir import Workdir
 
 app = typer.Typer(
     name="annotate",
@@ -32,7 +39,7 @@ EpisodeOpt = Annotated[
 ]
 
 
-def _episodes(work: Path, only: list[str] | None) -> tuple[object, object, list[str]]:
+def _episodes(work: Path, only: list[str] | None) -> tuple[Workdir, PipelineConfig, list[str]]:
     from annotator.errors import WorkdirError
     from annotator.workdir import Workdir
 
@@ -54,10 +61,11 @@ def _run_episode_stage(stage: str, work: Path, only: list[str] | None, force: bo
     from annotator.stages.runner import run_stage
 
     wd, cfg, eps = _episodes(work, only)
-    for ep in progress(eps, desc=stage, unit="episode"):
-        res = run_stage(stage, ep, cfg, wd, force=force)  # type: ignore[arg-type]
-        state = "current, skipped" if res.skipped else "done"
-        typer.echo(f"{stage} {ep}: {state} {_summary(res.stats)}")
+    with wd.lock():
+        for ep in progress(eps, desc=stage, unit="episode"):
+            res = run_stage(stage, ep, cfg, wd, force=force)
+            state = "current, skipped" if res.skipped else "done"
+            typer.echo(f"{stage} {ep}: {state} {_summary(res.stats)}")
 
 
 def _summary(stats: dict[str, object]) -> str:
@@ -78,6 +86,9 @@ def sim(
 ) -> None:
     """Simulate teleoperation episodes of the two-arm robot and write real logs."""
     from annotator.sim.generate import SimOptions, simulate
+    from annotator.workdir import check_folder
+
+    check_folder(out, "--out")
 
     opts = SimOptions.parse(
         task=task, variant=variant, episodes=episodes, seconds=seconds, resolution=resolution,
@@ -122,8 +133,10 @@ def ingest(
     from annotator.workdir import Workdir
 
     cfg = load_pipeline(pipeline)
-    for ep, stats in ingest_logs(logs, cfg, Workdir(work)):
-        typer.echo(f"ingest {ep}: {_summary(stats)}")
+    wd = Workdir(work)
+    with wd.lock():
+        for ep, stats in ingest_logs(logs, cfg, wd):
+            typer.echo(f"ingest {ep}: {_summary(stats)}")
 
 
 @app.command()
@@ -152,9 +165,12 @@ def shard(
 ) -> None:
     """Join frames, graphs and CoT into Parquet shards with meta/ (info, episodes, stats, split)."""
     from annotator.shards.builder import build_shards
+    from annotator.workdir import check_folder
 
+    check_folder(out, "--out")
     wd, cfg, eps = _episodes(work, episode)
-    summary = build_shards(wd, cfg, eps, out)  # type: ignore[arg-type]
+    with wd.lock():
+        summary = build_shards(wd, cfg, eps, out)
     typer.echo(f"shard: {_summary(summary)}")
 
 
@@ -182,7 +198,7 @@ def calibrate(work: WorkOpt, episode: EpisodeOpt = None) -> None:
 
     wd, cfg, eps = _episodes(work, episode)
     for ep in eps:
-        typer.echo(calibration_report(wd, cfg, ep).render())  # type: ignore[arg-type]
+        typer.echo(calibration_report(wd, cfg, ep).render())
 
 
 @app.command()
@@ -318,8 +334,8 @@ def run(
     result = run_pipeline(RunOptions(logs=tuple(logs), work=work, out=out, executor=cast(Executor, executor), workers=workers,
                                      address=address, include_failed=not strict), cfg)
     typer.echo(result.render())
-    if not result.ok:
-        raise typer.Exit(2)
+    if result.exit_code:  # 2: episodes failed on their input; 1: on a bug (traceback in the stage's log)
+        raise typer.Exit(result.exit_code)
 
 
 @app.command()
@@ -377,8 +393,17 @@ def main() -> None:
         if isinstance(code, int) and code:
             sys.exit(code)
     except AnnotatorError as err:
-        typer.echo(f"error: {err}", err=True)
+        typer.echo(f"{err.label}: {err}", err=True)
         sys.exit(err.exit_code)
+    except OSError as err:  # the machine (a full disk, read-only, permissions): one line; else a bug
+        from annotator.errors import storage_error
+
+        user = storage_error(err)
+        if user is None:
+            traceback.print_exc()
+            sys.exit(1)
+        typer.echo(f"error: {user}", err=True)
+        sys.exit(user.exit_code)
     except (typer.Exit, SystemExit) as ex:
         code = getattr(ex, "exit_code", getattr(ex, "code", 0))
         sys.exit(code if isinstance(code, int) else 1)

@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
+from annotator.config_checks import blank as _blank
+from annotator.config_checks import check_names as _check_names
+from annotator.config_checks import check_ranges as _check_ranges
 from annotator.errors import ConfigError
 
 ClockName = Literal["header", "log"]
@@ -449,8 +452,8 @@ def _convert(tp: Any, value: Any, source: Path, path: list[str]) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        if value != value:  # NaN
-            raise ConfigError(f"{where}: expected a number, got nan")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}; write a real value")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -474,41 +477,28 @@ def _check(cfg: PipelineConfig, source: Path) -> None:
         raise ConfigError(f"{source}: [robot] joints: the joint list is empty")
     if len(set(cfg.robot.joints)) != len(cfg.robot.joints):
         raise ConfigError(f"{source}: [robot] joints: a joint is listed twice")
+    _check_ranges(cfg, source)
+    _check_names(cfg, source)
     ep = cfg.episodes
-    if ep.split == "topic" and not ep.topic.strip():
+    if ep.split == "topic" and _blank(ep.topic):
         raise ConfigError(f'{source}: [episodes] topic: split = "topic" needs the marker topic')
-    if ep.gap_s <= 0:
-        raise ConfigError(f"{source}: [episodes] gap_s: must be positive, got {ep.gap_s}")
-    if ep.min_s < 0:
-        raise ConfigError(f"{source}: [episodes] min_s: must be at least 0, got {ep.min_s}")
-    if cfg.cot.delta_t < 1:
-        raise ConfigError(f"{source}: [cot] delta_t: must be at least 1, got {cfg.cot.delta_t}")
-    if cfg.cot.feasibility_frames < 1:
-        raise ConfigError(f"{source}: [cot] feasibility_frames: must be at least 1")
-    if not (0.0 < cfg.cot.gripper_closed_below_m <= cfg.cot.gripper_open_above_m):
+    if cfg.cot.gripper_closed_below_m > cfg.cot.gripper_open_above_m:
         raise ConfigError(
-            f"{source}: [cot] gripper_closed_below_m/gripper_open_above_m: need 0 < closed <= open"
+            f"{source}: [cot] gripper_closed_below_m/gripper_open_above_m: need closed <= open, got "
+            f"{cfg.cot.gripper_closed_below_m} > {cfg.cot.gripper_open_above_m}"
         )
-    if cfg.cot.openai.stride < 1 or cfg.cot.openai.concurrency < 1 or cfg.cot.openai.max_retries < 1:
-        raise ConfigError(f"{source}: [cot.openai] stride, concurrency and max_retries: must be at least 1")
-    if cfg.shard.action_horizon < 0:
-        raise ConfigError(f"{source}: [shard] action_horizon: must be >= 0")
-    if not (0.0 < cfg.graph.min_depth_m < cfg.graph.max_depth_m):
-        raise ConfigError(f"{source}: [graph] min_depth_m/max_depth_m: need 0 < min < max")
-    for name, cam in cfg.cameras.items():
-        if cam.intrinsics and len(cam.intrinsics) != 4:
-            raise ConfigError(f"{source}: [cameras.{name}] intrinsics: expected [fx, fy, cx, cy]")
-        if cam.depth_scale <= 0:
-            raise ConfigError(f"{source}: [cameras.{name}] depth_scale: must be positive")
+    if cfg.graph.min_depth_m >= cfg.graph.max_depth_m:
+        raise ConfigError(f"{source}: [graph] min_depth_m/max_depth_m: need min < max")
     _check_graph_depth(cfg, source)
     _check_grippers(cfg, source)
-    if cfg.align.state_max_gap_ms < 0:
-        raise ConfigError(f"{source}: [align] state_max_gap_ms: must be >= 0 (0 = from the joint stream's rate)")
     _check_graph(cfg, source)
     if cfg.graph.detector == "precomputed" and not cfg.graph.detections_file:
         raise ConfigError(f"{source}: [graph] detections_file: required when detector = 'precomputed'")
     if not cfg.robot.urdf.is_file():
         raise ConfigError(f"{source}: [robot] urdf: file not found: {cfg.robot.urdf}")
+    from annotator.kinematics import check_robot_names
+
+    check_robot_names(cfg.robot, source)
 
 
 def _check_graph_depth(cfg: PipelineConfig, source: Path) -> None:

@@ -300,6 +300,49 @@ class RobotModel:
         return self.link_poses(q, links)[..., :3, 3]
 
 
+def check_robot_names(robot: Any, source: Path) -> None:
+    """When a pipeline is loaded: the URDF parses and holds every name ``[robot]`` uses, the joints
+    (movable), graph joints, base frame and end effectors. (Camera frames may hang from a URDF link
+    through the log's /tf_static: ``check_camera_frame`` at ingest.)"""
+    from annotator.urdf import urdf_names
+
+    urdf = Path(robot.urdf)
+    links, joints = urdf_names(urdf, f"{source}: [robot] urdf")
+
+    def some(names: Sequence[str] | set[str]) -> str:
+        return ", ".join(sorted(names)[:6]) + (", ..." if len(names) > 6 else "")
+
+    for key, names in (("joints", robot.joints), ("graph_joints", robot.graph_joints)):
+        for name in names:
+            if name not in joints:
+                raise RobotModelError(
+                    f"{source}: [robot] {key}: joint '{name}' is not in {urdf} (its joints: {some(set(joints))})"
+                )
+            if key == "joints" and joints[name] == "fixed":
+                raise RobotModelError(f"{source}: [robot] joints: '{name}' is a fixed joint of {urdf}; remove it")
+    for key, names in (("base_frame", (robot.base_frame,)), ("end_effectors", robot.end_effectors)):
+        for name in names:
+            if name not in links:
+                raise RobotModelError(
+                    f"{source}: [robot] {key}: link '{name}' is not in {urdf} (its links: {some(links)})"
+                )
+
+
+def check_camera_frame(urdf: Path, base_frame: str, tf_static: Sequence[dict[str, Any]], frame: str, key: str,
+                       log: Path) -> None:
+    """What ``resolve_mount`` will need, checked at ingest with the URDF read as XML only: ``frame``
+    walked up /tf_static (``walk_tf_static``) ends at a URDF link; else a GeometryError."""
+    from annotator.urdf import urdf_names
+
+    links, _ = urdf_names(urdf)
+    cur, _T, path = walk_tf_static(tf_static, frame, base_frame, str(log))
+    if cur not in links:
+        how = "is neither in /tf_static nor" if len(path) == 1 else f"hangs in /tf_static from '{cur}', which is not"
+        raise GeometryError(
+            f"{log}: {key} '{frame}' {how} a link of {urdf}; fix {key} or publish the camera's mount on /tf_static"
+        )
+
+
 def _build_chain(text: str, urdf: Path) -> tuple[Any, Any]:
     import pytorch_kinematics as pk
     import torch

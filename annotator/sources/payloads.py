@@ -191,12 +191,13 @@ class LogPayloads:
         wanted: dict[str, np.ndarray] | None = None,
         fingerprint: dict[str, Any] | None = None,
         extract: Any = None,
+        identity: Any = None,
     ) -> None:
         from annotator.sources import open_log
         from annotator.sources.fingerprint import verify_log_unchanged
 
         self.log = Path(log)
-        verify_log_unchanged(self.log, fingerprint)
+        verify_log_unchanged(self.log, fingerprint, identity)
         self._extract = extract or image_payload
         self.indexes = {ix.stream: ix for ix in indexes}
         self._by_topic: dict[str, list[StreamIndex]] = {}

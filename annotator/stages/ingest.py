@@ -17,12 +17,17 @@ folder"):
 - ``metadata.json``: the episode, the log and its fingerprint (``sources.fingerprint``), its topics, the
   streams whose payloads the shard stage reads from the log, and the simulator's episode metadata.
 
-An episode whose completion marker matches the config (sections robot, cameras, streams, episodes) and
-the log (size + hash of its first and last MiB, and the episode's window) is skipped.
+An episode whose completion marker matches the config (sections robot, cameras, streams, episodes), the
+episode's window and the log is skipped. The log is matched by its identity (``annotator.sources.digest``),
+which the marker records as ``"source"``: every file's size and mtime (equal: the log is unchanged, nothing
+is read) and a content digest of every byte (the sizes equal but an mtime not: the digest decides),
+computed from the bytes the reader reads while ingesting. ``check_log`` is that check for a later stage
+that reads the log again.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -36,7 +41,8 @@ from annotator.config import PipelineConfig
 from annotator.episode_plan import EpisodePlan, plan_episodes, require_log
 from annotator.errors import GeometryError, LogError, TopicError
 from annotator.ingest_streams import StreamPlan, StreamWriter, msg_field
-from annotator.sources.fingerprint import log_fingerprint, log_hash
+from annotator.sources.digest import LogDigest, LogIdentity, check_unchanged, stat_identity
+from annotator.sources.fingerprint import log_fingerprint
 from annotator.workdir import Workdir, atomic_write_json
 
 STAGE = "ingest"
@@ -59,6 +65,47 @@ def payload_policy(cfg: PipelineConfig, stream: str) -> tuple[bool, bool]:
     work folder). A stream not stored is an index of the log (``sources.payloads.LogPayloads``)."""
     camera, _, kind = stream.rpartition(".")
     return camera == cfg.graph.camera and kind in ("depth", "segmentation"), kind in ("rgb", "depth")
+
+
+def recorded_source(work: Workdir, episode: str) -> LogIdentity | None:
+    """The log identity (content digest, file sizes and mtimes) the ingest marker of ``episode`` records."""
+    rec = work.done_record(episode, STAGE)
+    return LogIdentity.from_json(rec.get("source")) if rec else None
+
+
+def check_log(work: Workdir, episode: str, log: Path) -> None:
+    """For a stage that reads the log again: ``LogError`` unless ``log`` is the content ingest read."""
+    check_unchanged(Path(log), recorded_source(work, episode), episode)
+
+
+def _digest_cache(work: Workdir, log: Path) -> Path:
+    key = hashlib.sha256(str(Path(log).resolve()).encode()).hexdigest()[:16]
+    return work.root / "cache" / "digests" / f"{key}.json"
+
+
+def _digest_of_the_same_log(work: Workdir, log: Path) -> LogIdentity | None:
+    """The identity another episode of ``log`` (a split log, a LeRobot dataset) recorded, while the log's
+    sizes and mtimes are the same (the fast path's trust): one full read per log, not per episode."""
+    path = _digest_cache(work, log)
+    if not path.is_file():
+        return None
+    try:
+        rec = LogIdentity.from_json(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return rec if rec is not None and rec.files == stat_identity(log) else None
+
+
+def _remember_digest(work: Workdir, log: Path, source: LogIdentity) -> None:
+    atomic_write_json(_digest_cache(work, log), source.to_json())
+
+
+def _is_current(work: Workdir, episode: str, config_hash: str, window: str, log: Path) -> bool:
+    rec = work.done_record(episode, STAGE)
+    if not rec or rec.get("config_hash") != config_hash:
+        return False
+    source = LogIdentity.from_json(rec.get("source"))
+    return source is not None and rec.get("input_hash") == source.digest + window and source.matches(log)
 
 
 # ----------------------------------------------------------------------------- the plan of one log
@@ -222,20 +269,28 @@ def ingest_logs(
                 )
             seen[ep] = log
             require_log(log)  # a plan given as such may name a log that is gone since
-            input_hash = log_hash(log) + (f":{plan.start_ns}-{plan.end_ns}" if plan.split else "")
-            if work.is_current(ep, STAGE, config_hash, input_hash):
+            window = f":{plan.start_ns}-{plan.end_ns}" if plan.split else ""
+            if _is_current(work, ep, config_hash, window, log):
                 _follow_moved_log(work, ep, log)
                 rec = work.done_record(ep, STAGE) or {}
                 yield ep, {**rec.get("stats", {}), "skipped": True}
                 continue
-            stats = ingest_one(plan, cfg, work)
-            work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=input_hash, stats=stats)
+            source = _digest_of_the_same_log(work, log)  # another episode of this log computed it
+            if source is None:
+                digest = LogDigest(log)  # fed by the reader's own reads; the rest read at the end
+                stats = ingest_one(plan, cfg, work, digest)
+                source = LogIdentity(digest.hexdigest(), digest.identity)
+                _remember_digest(work, log, source)
+            else:
+                stats = ingest_one(plan, cfg, work)
+            work.mark_done(ep, STAGE, config_hash=config_hash, input_hash=source.digest + window, stats=stats,
+                           source=source.to_json())
             yield ep, {**stats, "skipped": False}
 
 
 def _follow_moved_log(work: Workdir, episode: str, log: Path) -> None:
     """A current episode whose log was given from a new place (moved or copied, the same content by
-    ``log_hash``): its metadata names the new place, so the stages that read payloads from the log find
+    its identity, ``sources.digest``): its metadata names the new place, so the stages that read payloads from the log find
     it. Nothing else changes (the marker, and so every later stage, stays current)."""
     path = work.stage_dir(episode, STAGE) / artifacts.METADATA_FILE
     md = artifacts.read_optional_json(path, None)
@@ -247,15 +302,17 @@ def _follow_moved_log(work: Workdir, episode: str, log: Path) -> None:
     atomic_write_json(path, md)
 
 
-def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[str, Any]:
+def ingest_one(
+    plan: EpisodePlan, cfg: PipelineConfig, work: Workdir, digest: LogDigest | None = None
+) -> dict[str, Any]:
     """Read one episode (its log, or its window of a split log) into ``W/episodes/<episode>/ingest``
-    (atomically); return the stats."""
+    (atomically); return the stats. With ``digest``, the bytes read feed the log's content digest."""
     from annotator.sources import normalize_topic, open_log
 
     log, episode = Path(plan.log), plan.episode
     window = (plan.start_ns, plan.end_ns) if plan.split else None
 
-    with open_log(log) as src:
+    with open_log(log, digest) as src:
         topics = src.topics()
         plans = stream_plans(cfg)
         for p in plans:
@@ -290,6 +347,7 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
             _check_topic(log, cfg, topics, md_topic, "[streams] metadata", STRING_TYPES)
         else:
             md_topic = ""
+        _check_graph_camera_mount(src, cfg, tf_topic, log)
 
         by_topic: dict[str, list[StreamWriter]] = {}
         tf: dict[tuple[str, str], dict[str, Any]] = {}
@@ -375,7 +433,6 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
                     "frame_id": cam.frame,
                     "source": "config",
                 }
-
             records = src.metadata()
             if not md_topic and records.get("episode"):
                 sim = _metadata_from_record(records["episode"], f"{log}: MCAP metadata 'episode'")
@@ -409,6 +466,20 @@ def ingest_one(plan: EpisodePlan, cfg: PipelineConfig, work: Workdir) -> dict[st
         if src.trimmed:
             stats["trimmed_messages"] = dict(sorted(src.trimmed.items()))
         return stats
+
+
+def _check_graph_camera_mount(src: Any, cfg: PipelineConfig, tf_topic: str, log: Path) -> None:
+    """Before the payloads are read: the graph camera's frame is a URDF link or mounted on one through
+    the log's /tf_static (what the graph stage needs; a mistake found in a second, not after align)."""
+    from annotator.kinematics import check_camera_frame
+    from annotator.urdf import urdf_names
+
+    g = cfg.graph.camera
+    frame = cfg.cameras[g].frame
+    if frame.lstrip("/") in urdf_names(cfg.robot.urdf)[0]:
+        return
+    tf = [tr for m in (src.messages([tf_topic]) if tf_topic else ()) for tr in tf_records(m.msg)]
+    check_camera_frame(cfg.robot.urdf, cfg.robot.base_frame, tf, frame, f"[cameras.{g}] frame", log)
 
 
 def _log_size(log: Path) -> int:
