@@ -7,13 +7,13 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from annotator.ingest_streams import _binary_array
 from annotator.perception import backprojection as bp
 from annotator.perception.backprojection import mask_nonzero
 from annotator.perception.detectors import DetectorInput, SimDetector
 from annotator.perception.grasp import voxel_means as _voxel_means
 from annotator.shards.columns import DEPTH_RAW, CameraPlan
 from annotator.shards.payloads import _depth_is_mm_already, depth_to_mm
+from annotator.sources.payloads import binary_array as _binary_array
 
 
 def _voxel_means_reference(points: np.ndarray, size: float) -> np.ndarray:
