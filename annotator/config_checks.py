@@ -23,6 +23,7 @@ RANGES: tuple[tuple[str, str, float | None, float | None, bool, bool], ...] = (
     ("graph", "min_depth_m", 0.0, None, False, True),
     ("graph", "max_depth_m", 0.0, None, False, True),
     ("graph", "min_score", 0.0, 1.0, True, True),
+    ("graph", "nms_iou", 0.0, 1.0, False, True),  # 1 = no suppression
     ("graph", "grasp_radius_m", 0.0, None, True, True),
     ("graph.noise", "box_jitter_px", 0.0, None, True, True),
     ("graph.noise", "miss_rate", 0.0, 1.0, True, True),

@@ -373,9 +373,13 @@ def _zero_depth(log: Path, dst: Path, which: Callable[[int], bool]) -> Path:
 def test_all_zero_depth_image_flags_its_nodes(short_log: Path, tmp_path: Path) -> None:
     bad = _zero_depth(short_log, tmp_path / "zero5.mcap", lambda i: 10 <= i < 15)
     work = tmp_path / "W"
-    episode = ingest(bad, work)
-    stage("align", episode, work)
-    stats = stage("graph", episode, work)
+    # per-frame nodes (temporal = "none"): the causal tracker would carry them through, flagged predicted
+    toml = tmp_path / "none.toml"
+    toml.write_text(pipeline_text().replace('depth = "centroid"', 'depth = "centroid"\ntemporal = "none"'))
+    cfg = load_pipeline(toml)
+    episode = ingest(bad, work, cfg)
+    stage("align", episode, work, cfg)
+    stats = stage("graph", episode, work, cfg)
     assert stats["frames_zero_depth"] == 5
     frames = (
         pq.read_table(work / "episodes" / episode / "align" / "frames.parquet", columns=["head.depth.row"])

@@ -79,7 +79,10 @@ def first_pass(sim_log: Callable[..., Path], tmp_path_factory: pytest.TempPathFa
     """(shards, LeRobot export with depth) of the sim pipeline with box-only detections."""
     root = tmp_path_factory.mktemp("roundtrip")
     p1 = root / "p1.toml"
-    p1.write_text(pipeline_text() + "\n[graph.noise]\nmasks = false\n")
+    # temporal = "none" in both passes: the second pass's detections are the first pass's graph, and a
+    # causal tracker run again over them would confirm each object one frame later than the first did.
+    p1.write_text(pipeline_text().replace('depth = "centroid"', 'depth = "centroid"\ntemporal = "none"')
+                  + "\n[graph.noise]\nmasks = false\n")
     cli("run", sim_log(), "--pipeline", p1, "--work", root / "w1", "--out", root / "s1")
     cli("export", "--shards", root / "s1", "--out", root / "e1", "--depth")
     return root / "s1", root / "e1"
@@ -152,6 +155,7 @@ def test_round_trip_gives_the_same_graph_and_cot(first_pass: tuple[Path, Path], 
         .replace(
             'detections_file = "detections.jsonl"', f'detections_file = "{tmp_path / "detections.jsonl"}"'
         )
+        .replace('detector = "precomputed"', 'detector = "precomputed"\ntemporal = "none"')
     )
     cli("run", e1, "--pipeline", p2, "--work", tmp_path / "w2", "--out", tmp_path / "s2")
     a, b = shard_rows(s1), shard_rows(tmp_path / "s2")

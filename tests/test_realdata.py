@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -198,6 +199,8 @@ reference = "cam"
 
 [graph]
 camera = "cam"
+depth = "plane"  # the log's cameras are RGB only (a depth-less graph camera in another mode is refused)
+support_z_m = 0.0
 """
 
 
@@ -216,12 +219,21 @@ def test_ingest_the_rerun_mcap(tmp_path: Path) -> None:
     assert ep == "rerun_ros2_all_sensor_msgs"
     assert stats["messages"] == {"cam.rgb": 1, "raw.rgb": 1, "joint_state": 15}
     ing = work.stage_dir(ep, "ingest")
-    cam = pq.read_table(ing / "streams" / "cam.rgb.parquet").to_pylist()[0]
+    from annotator.artifacts import payload_values
+
+    def first_row(stream: str) -> dict[str, Any]:
+        """The stream's first row, its payload read back from the log (ingest indexes colour, #17)."""
+        t = pq.read_table(ing / "streams" / f"{stream}.parquet")
+        row = t.to_pylist()[0]
+        row["data"] = payload_values(ing, cfg, stream, t.column("data").take([0]), np.arange(1))[0]
+        return row
+
+    cam = first_row("cam.rgb")
     assert (cam["encoding"], cam["width"], cam["height"], cam["step"]) == ("jpeg", 640, 480, 0)
     import cv2
 
     assert cv2.imdecode(np.frombuffer(cam["data"], np.uint8), cv2.IMREAD_COLOR).shape == (480, 640, 3)
-    raw = pq.read_table(ing / "streams" / "raw.rgb.parquet").to_pylist()[0]
+    raw = first_row("raw.rgb")
     assert (raw["encoding"], raw["width"], raw["height"], raw["step"], len(raw["data"])) == (
         "rgb8",
         640,

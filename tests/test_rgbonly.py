@@ -40,7 +40,7 @@ def _annotate(*args: str | Path) -> subprocess.CompletedProcess[str]:
     [
         ('depth = "centroid"', r"\[graph\] depth: mode 'centroid' needs a depth image but camera 'head' has none"),
         ('depth = "plane"', r"\[graph\] support_z_m: depth = \"plane\" needs the height"),
-        ('depth = "plane"\nsupport_z_m = nan', r"\[graph\] support_z_m: expected a number, got nan"),
+        ('depth = "plane"\nsupport_z_m = nan', r"\[graph\] support_z_m: expected a finite number, got nan"),
         ('depth = "plane"\nsupport_z_m = 0.75\nplane_shape = "cube"', r"\[graph\] plane_shape: expected one of"),
     ],
 )

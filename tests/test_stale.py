@@ -60,8 +60,19 @@ def _flip_a_jpeg_byte_in_the_middle(log: Path) -> int:
 
 
 def _jpegs(work: Path) -> list[bytes]:
-    streams = sorted((work / "episodes/ep/ingest/streams").glob("*.rgb.parquet"))
-    return [v for f in streams for v in pq.read_table(f).column("data").to_pylist()]
+    """Every colour payload of the episode as the later stages get it: ingest indexes the colour
+    messages (#17) and they are read back from the log through that index."""
+    import numpy as np
+
+    from annotator.artifacts import payload_values
+
+    cfg = load_pipeline(PIPELINE)
+    ingest_dir = work / "episodes/ep/ingest"
+    out: list[bytes] = []
+    for f in sorted((ingest_dir / "streams").glob("*.rgb.parquet")):
+        t = pq.read_table(f)
+        out += payload_values(ingest_dir, cfg, f.name[: -len(".parquet")], t.column("data"), np.arange(len(t)))
+    return out
 
 
 def test_changed_middle_bytes_are_never_reused(plain_log: Path, tmp_path: Path) -> None:
